@@ -1,0 +1,1 @@
+"""Evaluation utilities: benchmark and test inputs for the planning kernels."""

@@ -1,0 +1,1 @@
+"""Torch perception front-end (later issues)."""

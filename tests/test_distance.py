@@ -1,0 +1,64 @@
+"""distance_transform: exact against scipy, degenerate masks, jit/vmap behaviour."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import mvpnav_jax as mj
+
+edt = jax.jit(mj.distance_transform, static_argnums=())
+
+
+def scipy_edt(mask, c):
+    return ndimage.distance_transform_edt(~mask) * c
+
+
+def test_matches_scipy_on_house_obstacles(house_maps, synthetic_maps):
+    for m in house_maps + synthetic_maps:
+        for mask in (m.obstacle, m.unknown, ~m.free):
+            got = np.asarray(edt(mask, 0.05))
+            np.testing.assert_allclose(got, scipy_edt(mask, 0.05), rtol=1e-6, atol=1e-6, err_msg=m.name)
+
+
+@pytest.mark.parametrize("density", [0.0005, 0.01, 0.2])
+def test_matches_scipy_on_random_masks(density):
+    rng = np.random.default_rng(int(density * 1e4))
+    mask = rng.random((200, 300)) < density
+    mask[0, 0] = True
+    np.testing.assert_allclose(np.asarray(edt(mask, 1.0)), scipy_edt(mask, 1.0), rtol=1e-6, atol=1e-5)
+
+
+def test_far_cells_take_the_exact_path():
+    # One True cell in a corner: most cells lie beyond the fast window, so the full pass decides.
+    mask = np.zeros((300, 320), bool)
+    mask[3, 5] = True
+    got = np.asarray(edt(mask, 0.1))
+    ii, jj = np.indices(mask.shape)
+    np.testing.assert_allclose(got, np.hypot(ii - 3, jj - 5) * 0.1, rtol=1e-6)
+
+
+def test_no_true_cell_is_inf_and_all_true_is_zero():
+    assert np.all(np.isinf(np.asarray(edt(np.zeros((50, 200), bool), 1.0))))
+    assert np.all(np.asarray(edt(np.ones((50, 200), bool), 1.0)) == 0)
+
+
+def test_vmap_equals_loop_and_compiles_once():
+    rng = np.random.default_rng(3)
+    masks = rng.random((4, 64, 200)) < 0.01
+    traces = []
+
+    def counted(m):
+        traces.append(1)
+        return mj.distance_transform(m, 0.05)
+
+    f = jax.jit(counted)
+    loop = np.stack([np.asarray(f(m)) for m in masks])
+    assert len(traces) == 1
+    batched = np.asarray(jax.jit(jax.vmap(lambda m: mj.distance_transform(m, 0.05)))(masks))
+    np.testing.assert_allclose(batched, loop, rtol=1e-6)
+
+
+def test_rejects_non_2d():
+    with pytest.raises(ValueError, match="2-D"):
+        mj.distance_transform(jnp.zeros((3, 4, 5), bool))

@@ -1,0 +1,143 @@
+"""eikonal_distance: parity with scikit-fmm on real maps, exact distances, degenerate inputs."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mvpnav_jax as mj
+from eval import reference_planner as ref
+
+solve = jax.jit(mj.eikonal_solve, static_argnames=("max_iters",))
+
+
+def goal_cell(m, rng):
+    cells = np.argwhere(m.free & ~m.obstacle)
+    return cells[rng.integers(len(cells))]
+
+
+def sources_at(shape, cell):
+    s = np.zeros(shape, bool)
+    s[tuple(cell)] = True
+    return s
+
+
+def test_matches_skfmm_order1_on_houses(house_maps, synthetic_maps):
+    rng = np.random.default_rng(0)
+    for m in house_maps + synthetic_maps:
+        trav = m.free
+        src = sources_at(trav.shape, goal_cell(m, rng))
+        res = solve(trav, src, 0.05)
+        got = np.asarray(res.distance)
+        want = ref.travel_time(trav, src, 0.05, order=1)
+        assert int(res.iterations) < 64 and float(res.residual) <= 1e-5
+        np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want), err_msg=m.name)
+        fin = np.isfinite(want)
+        np.testing.assert_allclose(got[fin], want[fin], rtol=1e-4, atol=1e-4, err_msg=m.name)
+
+
+def test_close_to_skfmm_order2_on_houses(house_maps):
+    rng = np.random.default_rng(1)
+    for m in house_maps:
+        src = sources_at(m.free.shape, goal_cell(m, rng))
+        got = np.asarray(solve(m.free, src, 0.05).distance)
+        want = ref.travel_time(m.free, src, 0.05, order=2)
+        fin = np.isfinite(want)
+        rel = np.abs(got[fin] - want[fin]) / np.maximum(want[fin], 0.5)
+        # First order overestimates along diagonals; a few percent on metre-scale paths.
+        assert np.median(rel) < 0.03 and np.percentile(rel, 99) < 0.08, m.name
+
+
+def test_with_speed_matches_skfmm_travel_time(house_maps):
+    m = house_maps[0]
+    src = sources_at(m.free.shape, goal_cell(m, np.random.default_rng(2)))
+    speed = np.asarray(mj.hazard_speed(mj.distance_transform(~m.free, 0.05), mj.PlannerParams()))
+    got = np.asarray(solve(m.free, src, 0.05, speed).distance)
+    want = ref.travel_time(m.free, src, 0.05, speed, order=1)
+    fin = np.isfinite(want)
+    np.testing.assert_allclose(got[fin], want[fin], rtol=2e-4, atol=1e-4)
+
+
+def test_empty_map_approximates_euclidean_distance():
+    n, c = 121, 0.05
+    src = sources_at((n, n), (60, 60))
+    got = np.asarray(solve(np.ones((n, n), bool), src, c).distance)
+    ii, jj = np.indices((n, n))
+    exact = np.hypot(ii - 60, jj - 60) * c
+    np.testing.assert_allclose(got[60, :], exact[60, :], rtol=1e-5)  # exact along the axes
+    assert np.all(got >= exact - 1e-5)  # the upwind scheme never undershoots a point source
+    rel = (got - exact)[exact > 0.5] / exact[exact > 0.5]
+    assert rel.max() < 0.09
+
+
+def test_constant_speed_scales_time():
+    src = sources_at((40, 50), (5, 5))
+    trav = np.ones((40, 50), bool)
+    d1 = np.asarray(solve(trav, src, 0.1).distance)
+    d2 = np.asarray(solve(trav, src, 0.1, jnp.full((40, 50), 2.0)).distance)
+    np.testing.assert_allclose(d2, d1 / 2, rtol=1e-5)
+
+
+def test_degenerate_inputs():
+    trav = np.ones((30, 40), bool)
+    none = np.asarray(solve(trav, np.zeros_like(trav), 1.0).distance)
+    assert np.all(np.isinf(none))
+    # A wall cuts the map: the far side is unreachable (inf, not NaN).
+    walled = trav.copy()
+    walled[:, 20] = False
+    d = np.asarray(solve(walled, sources_at(trav.shape, (3, 3)), 1.0).distance)
+    assert np.all(np.isinf(d[:, 20:])) and np.all(np.isfinite(d[:, :20]))
+    # A source on an obstacle still spreads into its free neighbours.
+    src = sources_at(trav.shape, (10, 20))
+    d = np.asarray(solve(walled, src, 1.0).distance)
+    assert d[10, 20] == 0 and d[10, 19] == pytest.approx(1.0) and d[10, 21] == pytest.approx(1.0)
+    # Nothing traversable but the source.
+    d = np.asarray(solve(np.zeros_like(trav), src, 1.0).distance)
+    assert d[10, 20] == 0 and np.isinf(d).sum() == d.size - 1
+    # Zero or NaN speed blocks a cell.
+    speed = np.ones(trav.shape)
+    speed[:, 25] = 0.0
+    speed[:, 26] = np.nan
+    d = np.asarray(solve(trav, sources_at(trav.shape, (3, 3)), 1.0, speed).distance)
+    assert np.all(np.isinf(d[:, 25:27])) and not np.any(np.isnan(d))
+
+
+def test_iteration_bound_is_respected():
+    # A serpentine corridor needs many sweeps; with max_iters=2 the solver stops there.
+    trav = np.ones((60, 60), bool)
+    for k, r in enumerate(range(5, 60, 10)):
+        trav[r, :] = False
+        trav[r, 1 if k % 2 else 58] = True
+    src = sources_at(trav.shape, (0, 0))
+    short = solve(trav, src, 1.0, max_iters=2)
+    full = solve(trav, src, 1.0)
+    assert int(short.iterations) == 2 and float(short.residual) > 1e-5
+    assert float(full.residual) <= 1e-5
+    want = ref.travel_time(trav, src, 1.0, order=1)
+    fin = np.isfinite(want)
+    np.testing.assert_allclose(np.asarray(full.distance)[fin], want[fin], rtol=1e-5)
+
+
+def test_vmap_and_batching_strategies_equal_loop(synthetic_maps):
+    m = synthetic_maps[0]
+    rng = np.random.default_rng(4)
+    srcs = np.stack([sources_at(m.free.shape, goal_cell(m, rng)) for _ in range(3)])
+    trav = np.broadcast_to(m.free, srcs.shape)
+    traces = []
+
+    def one(t, s):
+        traces.append(1)
+        return mj.eikonal_distance(t, s, 0.05)
+
+    single = jax.jit(one)
+    loop = np.stack([np.asarray(single(t, s)) for t, s in zip(trav, srcs)])
+    assert len(traces) == 1
+    for strategy in ("vmap", "map", "sharded_map"):
+        out = np.asarray(jax.jit(mj.batched(functools.partial(mj.eikonal_distance, cell_size=0.05), strategy))(trav, srcs))
+        np.testing.assert_array_equal(out, loop, err_msg=strategy)
+
+
+def test_shape_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="same 2-D shape"):
+        mj.eikonal_distance(jnp.ones((4, 5), bool), jnp.ones((5, 4), bool))
