@@ -82,7 +82,9 @@ def batched(fn: Callable, strategy: str = "auto") -> Callable:
         return apply_map
 
     def apply_sharded(*args):
-        devices = np.array(jax.local_devices())
+        size = jax.tree_util.tree_leaves(args)[0].shape[0]
+        # A batch smaller than the device count uses that many devices: padding would be wasted work.
+        devices = np.array(jax.local_devices()[:size])
         if devices.size == 1:
             return apply_map(*args)
         padded, size = _pad_batch(args, devices.size)

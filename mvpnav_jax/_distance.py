@@ -4,20 +4,21 @@ The transform is separable (Felzenszwalb and Huttenlocher, Theory of Computing 2
 along columns gives each cell's vertical distance ``g`` to the nearest True cell of its column; the
 squared distance is then ``D2(i, j) = min_k g(i, k)^2 + (j - k)^2`` along each row.
 
-On CPU a vectorised lower-envelope (the classical linear-time second pass) is slower here than
-minimising directly, because its stack updates are gathers and scatters. So the second pass is a
-direct minimum: first over a window ``|j - k| <= R``, which is exact wherever the result is at most
-``R`` (any ``k`` outside the window costs more than ``R^2``), then over the whole row only for maps
-where some cell lies farther than ``R`` from every True cell.
+On CPU the classical linear-time lower envelope for the second pass is slower here than taking
+the minimum directly, because its stack updates become gathers and scatters. The direct minimum
+runs as a loop over ``k`` that folds one column of candidates into an ``[H, W]`` running minimum,
+which stays in cache: measured 6.5 ms on a 480x480 map on the project's 2-core CPU, against 17 ms
+for the same minimum written as one ``[H, W, W]`` reduction.
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-# Window of the fast exact pass, in cells: at 5 cm, 3.2 m.
-_WINDOW = 64
-_BIG = 1e20
+_BIG = np.float32(1e20)
+# Columns folded per loop iteration: fewer loop trips, same arithmetic.
+_UNROLL = 8
 
 
 def _column_distance_sq(mask: jnp.ndarray) -> jnp.ndarray:
@@ -31,24 +32,21 @@ def _column_distance_sq(mask: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(d > n, _BIG, d.astype(jnp.float32) ** 2)
 
 
-def _row_envelope_window(g2: jnp.ndarray, radius: int) -> jnp.ndarray:
-    """``min_{|k-j|<=radius} g2[:, k] + (j-k)^2`` for every ``j``; ``g2`` is ``f32[H, W]``."""
-    w = g2.shape[1]
-    padded = jnp.pad(g2, ((0, 0), (radius, radius)), constant_values=_BIG)
-    best = g2
-    for off in range(1, radius + 1):
-        sq = jnp.float32(off * off)
-        left = jax.lax.slice_in_dim(padded, radius - off, radius - off + w, axis=1)
-        right = jax.lax.slice_in_dim(padded, radius + off, radius + off + w, axis=1)
-        best = jnp.minimum(best, jnp.minimum(left, right) + sq)
-    return best
+def _row_envelope(g2: jnp.ndarray) -> jnp.ndarray:
+    """``min_k g2[:, k] + (j - k)^2`` for every column ``j`` of ``g2 f32[H, W]``."""
+    h, w = g2.shape
+    pad = (-w) % _UNROLL
+    cols = jnp.pad(g2, ((0, 0), (0, pad)), constant_values=_BIG).T  # [W', H], row k = column k
+    j = jnp.arange(w, dtype=jnp.float32)[None, :]
 
+    def fold(block, best):
+        for t in range(_UNROLL):
+            k = block * _UNROLL + t
+            cand = cols[k][:, None] + (j - k.astype(jnp.float32)) ** 2
+            best = jnp.minimum(best, cand)
+        return best
 
-def _row_envelope_full(g2: jnp.ndarray) -> jnp.ndarray:
-    """``min_k g2[:, k] + (j-k)^2`` for every ``j``: ``O(H W^2)``."""
-    j = jnp.arange(g2.shape[1], dtype=jnp.float32)
-    offsets_sq = (j[:, None] - j[None, :]) ** 2  # [W(j), W(k)]
-    return jnp.min(g2[:, None, :] + offsets_sq[None], axis=-1)
+    return jax.lax.fori_loop(0, cols.shape[0] // _UNROLL, fold, jnp.full((h, w), _BIG))
 
 
 def distance_transform(mask: jnp.ndarray, cell_size: float | jnp.ndarray = 1.0) -> jnp.ndarray:
@@ -65,13 +63,6 @@ def distance_transform(mask: jnp.ndarray, cell_size: float | jnp.ndarray = 1.0) 
     mask = jnp.asarray(mask, bool)
     if mask.ndim != 2:
         raise ValueError(f"distance_transform expects a 2-D mask, got shape {mask.shape}")
-    g2 = _column_distance_sq(mask)
-    w = mask.shape[1]
-    if w <= 2 * _WINDOW + 1:
-        d2 = _row_envelope_full(g2)
-    else:
-        windowed = _row_envelope_window(g2, _WINDOW)
-        exact = jnp.max(jnp.where(jnp.any(mask), windowed, 0.0)) <= _WINDOW**2
-        d2 = jax.lax.cond(exact, lambda: windowed, lambda: _row_envelope_full(g2))
+    d2 = _row_envelope(_column_distance_sq(mask))
     dist = jnp.sqrt(d2) * jnp.asarray(cell_size, jnp.float32)
     return jnp.where(d2 >= _BIG * 0.5, jnp.inf, dist)

@@ -11,7 +11,7 @@ the same discrete solution. Sweeps follow Detrixhe, Gibou and Min (J. Comput. Ph
 of one anti-diagonal ``i + j = d`` do not depend on each other, so a sweep is one ``lax.scan`` over
 the ``H + W - 1`` anti-diagonals of a skewed copy of the grid, each step updating a whole diagonal.
 Four sweep orders (anti-diagonals ascending and descending, on the grid and its mirror image) make
-one iteration; iterations repeat until no cell changes by more than ``tol``.
+one iteration; iterations repeat until one more update would change no cell by more than ``tol``.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 # Stand-in for +inf inside the solver: keeps a - b finite where both neighbours are unreached.
-_BIG = jnp.float32(1e10)
+_BIG = np.float32(1e10)
 
 
 class EikonalResult(NamedTuple):
@@ -30,21 +30,26 @@ class EikonalResult(NamedTuple):
 
     distance: jnp.ndarray  # [H, W] travel time, +inf where unreachable
     iterations: jnp.ndarray  # i32[] iterations run (four sweeps each)
-    residual: jnp.ndarray  # f32[] largest change in the last iteration
+    residual: jnp.ndarray  # f32[] largest change one more update would make
 
 
-def _skew_indices(h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Gather indices between a ``[H, W]`` grid and its ``[H+W-1, H]`` anti-diagonal layout.
+def _skew(x: jnp.ndarray, pad) -> jnp.ndarray:
+    """``[H, W]`` to its ``[H+W-1, H]`` anti-diagonal layout: ``out[d, i] = x[i, d - i]``.
 
-    Row ``d`` of the skewed layout holds the cells ``(i, d - i)``; ``valid`` marks the real ones.
+    A shear by reshaping, no gather: with every row padded to ``W + H`` and the whole read back
+    with rows of ``W + H - 1``, element ``(i, j)`` lands in column ``i + j``. Cells off the grid
+    (``d - i`` outside ``[0, W)``) read ``pad``.
     """
-    d = np.arange(h + w - 1)[:, None]
-    i = np.arange(h)[None, :]
-    j = d - i
-    valid = (j >= 0) & (j < w)
-    flat = np.where(valid, i * w + np.clip(j, 0, w - 1), 0)
-    d_of = np.arange(h)[:, None] + np.arange(w)[None, :]  # [H, W] the diagonal of each cell
-    return flat, valid, d_of
+    h, w = x.shape
+    padded = jnp.pad(x, ((0, 0), (0, h)), constant_values=pad).reshape(-1)
+    return padded[: h * (w + h - 1)].reshape(h, w + h - 1).T
+
+
+def _unskew(s: jnp.ndarray, w: int) -> jnp.ndarray:
+    """Inverse of :func:`_skew`: ``[H+W-1, H]`` back to ``[H, W]``."""
+    d, h = s.shape
+    flat = jnp.pad(s.T.reshape(-1), (0, h))
+    return flat.reshape(h, d + 1)[:, :w]
 
 
 def _godunov(a: jnp.ndarray, b: jnp.ndarray, f: jnp.ndarray) -> jnp.ndarray:
@@ -52,6 +57,19 @@ def _godunov(a: jnp.ndarray, b: jnp.ndarray, f: jnp.ndarray) -> jnp.ndarray:
     disc = 2.0 * f * f - diff * diff
     two_sided = 0.5 * (a + b + jnp.sqrt(jnp.maximum(disc, 0.0)))
     return jnp.where(jnp.abs(diff) >= f, jnp.minimum(a, b) + f, two_sided)
+
+
+def _update_residual(u: jnp.ndarray, cost: jnp.ndarray) -> jnp.ndarray:
+    """``f32[]``: the largest decrease one more update of every cell at once would make.
+
+    Zero exactly when ``u`` is a fixed point of the update, which is when a further Gauss-Seidel
+    iteration would change nothing; far cheaper than running that iteration to find out.
+    """
+    p = jnp.pad(u, 1, constant_values=_BIG)
+    a = jnp.minimum(p[:-2, 1:-1], p[2:, 1:-1])
+    b = jnp.minimum(p[1:-1, :-2], p[1:-1, 2:])
+    new = jnp.minimum(u, _godunov(a, b, cost))
+    return jnp.max(jnp.where(new < _BIG * 0.5, u - new, 0.0))
 
 
 def _sweep(s: jnp.ndarray, cost: jnp.ndarray, reverse: bool) -> jnp.ndarray:
@@ -96,7 +114,7 @@ def eikonal_solve(
       cell_size: metres per cell.
       speed: optional ``f32[H, W]``, the front's speed per cell (> 0; cells with speed <= 0 or NaN are
         not traversable). ``None`` means 1 everywhere, so the result is a geodesic distance in metres.
-      tol: stop when no cell changed by more than this (in the result's units) over an iteration.
+      tol: stop when one more update would change no cell by more than this (the result's units).
       max_iters: bound on iterations (four sweeps each).
 
     Returns:
@@ -122,26 +140,14 @@ def eikonal_solve(
     cost = jnp.where(sources, _BIG, cost)
     field = jnp.where(sources, 0.0, _BIG).astype(jnp.float32)
 
-    flat, valid, d_of = _skew_indices(h, w)
-    cols = np.arange(h)[None, :]
-
-    def skew(x, pad):
-        return jnp.where(valid, x.reshape(-1)[flat], pad)
-
-    def unskew(s):
-        return s[d_of, np.broadcast_to(np.arange(h)[:, None], (h, w))]
-
-    costs = (skew(cost, _BIG), skew(cost[:, ::-1], _BIG))
-    del cols
+    costs = (_skew(cost, _BIG), _skew(cost[:, ::-1], _BIG))
 
     def iteration(u):
-        s = skew(u, _BIG)
-        s = _sweep(s, costs[0], reverse=False)
+        s = _sweep(_skew(u, _BIG), costs[0], reverse=False)
         s = _sweep(s, costs[0], reverse=True)
-        m = skew(unskew(s)[:, ::-1], _BIG)
-        m = _sweep(m, costs[1], reverse=False)
+        m = _sweep(_skew(_unskew(s, w)[:, ::-1], _BIG), costs[1], reverse=False)
         m = _sweep(m, costs[1], reverse=True)
-        return unskew(m)[:, ::-1]
+        return _unskew(m, w)[:, ::-1]
 
     def cond(carry):
         _, it, res = carry
@@ -150,9 +156,7 @@ def eikonal_solve(
     def body(carry):
         u, it, _ = carry
         new = iteration(u)
-        reached = new < _BIG * 0.5
-        res = jnp.max(jnp.where(reached, u - new, 0.0))
-        return new, it + 1, res
+        return new, it + 1, _update_residual(new, cost)
 
     u, iters, res = jax.lax.while_loop(
         cond, body, (field, jnp.int32(0), jnp.float32(jnp.inf))

@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._distance import distance_transform
 from ._eikonal import eikonal_distance
@@ -24,10 +25,10 @@ from ._value_map import wrap_angle
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 
 # The eight neighbours in the order that breaks ties (first minimum wins).
-NEIGHBOURS = jnp.array(
-    [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], jnp.int32
+NEIGHBOURS = np.array(
+    [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], np.int32
 )
-_BIG = jnp.float32(1e30)
+_BIG = np.float32(1e30)
 
 
 class FloorCheck(NamedTuple):

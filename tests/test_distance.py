@@ -7,7 +7,7 @@ from scipy import ndimage
 
 import mvpnav_jax as mj
 
-edt = jax.jit(mj.distance_transform, static_argnums=())
+edt = jax.jit(mj.distance_transform)
 
 
 def scipy_edt(mask, c):
@@ -29,8 +29,7 @@ def test_matches_scipy_on_random_masks(density):
     np.testing.assert_allclose(np.asarray(edt(mask, 1.0)), scipy_edt(mask, 1.0), rtol=1e-6, atol=1e-5)
 
 
-def test_far_cells_take_the_exact_path():
-    # One True cell in a corner: most cells lie beyond the fast window, so the full pass decides.
+def test_single_cell_gives_euclidean_distance():
     mask = np.zeros((300, 320), bool)
     mask[3, 5] = True
     got = np.asarray(edt(mask, 0.1))
