@@ -176,8 +176,10 @@ def _segment_coords(a, b, X, Y):
     return s, perp, length
 
 
-def segment_mask(a, b, radius, shape, cell_size, origin) -> np.ndarray:
-    """Cells whose centre is within ``radius`` of the segment a-b (a thick segment, round caps).
+def segment_mask(a, b, radius, shape, cell_size, origin, round_caps=True) -> np.ndarray:
+    """Cells whose centre is within ``radius`` of the segment a-b: a thick segment with round caps,
+    or with ``round_caps=False`` only the cells that project onto the segment (flat ends, used to
+    cut door openings).
 
     Args:
         a, b: (x, y) end points in world coordinates.
@@ -192,26 +194,12 @@ def segment_mask(a, b, radius, shape, cell_size, origin) -> np.ndarray:
     if win is not None:
         rows, cols, X, Y = win
         s, perp, length = _segment_coords(a, b, X, Y)
-        # distance to the segment: perpendicular inside [0, L], else to the nearest end point
-        over = np.where(s < 0, -s, np.where(s > length, s - length, 0.0))
-        out[rows, cols] = np.hypot(over, perp) <= radius + _EPS
-    return out
-
-
-def _strip_mask(a, b, radius, shape, cell_size, origin) -> np.ndarray:
-    """Cells whose centre projects onto the segment a-b and is within ``radius`` of its line
-    (a rectangle with flat ends; used to cut door openings).
-
-    Returns:
-        bool[H, W].
-    """
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    out = np.zeros(shape, dtype=bool)
-    win = _window(np.minimum(a, b) - radius, np.maximum(a, b) + radius, shape, cell_size, origin)
-    if win is not None:
-        rows, cols, X, Y = win
-        s, perp, length = _segment_coords(a, b, X, Y)
-        out[rows, cols] = (s >= -_EPS) & (s <= length + _EPS) & (perp <= radius + 1e-6)
+        if round_caps:
+            # distance to the segment: perpendicular inside [0, L], else to the nearest end point
+            over = np.where(s < 0, -s, np.where(s > length, s - length, 0.0))
+            out[rows, cols] = np.hypot(over, perp) <= radius + _EPS
+        else:
+            out[rows, cols] = (s >= -_EPS) & (s <= length + _EPS) & (perp <= radius + 1e-6)
     return out
 
 
@@ -508,7 +496,7 @@ def rasterize_house(
         band = segment_mask(a, b, radius, *grid)
         for p0, p1 in openings:
             if _collinear(a, b, p0, p1):
-                band &= ~_strip_mask(p0, p1, radius, *grid)
+                band &= ~segment_mask(p0, p1, radius, *grid, round_caps=False)
         obstacle |= band
 
     for obj in house.get("objects", []):

@@ -7,8 +7,8 @@ squared distance is then ``D2(i, j) = min_k g(i, k)^2 + (j - k)^2`` along each r
 On CPU the classical linear-time lower envelope for the second pass is slower here than taking
 the minimum directly, because its stack updates become gathers and scatters. The direct minimum
 runs as a loop over ``k`` that folds one column of candidates into an ``[H, W]`` running minimum,
-which stays in cache: measured 6.5 ms on a 480x480 map on the project's 2-core CPU, against 17 ms
-for the same minimum written as one ``[H, W, W]`` reduction.
+which stays in cache: measured 7.4 ms on a 480x480 house map on the project's 2-core CPU (scipy
+6.6 ms), against 17 ms for the same minimum written as one ``[H, W, W]`` reduction.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import numpy as np
 
 _BIG = np.float32(1e20)
 # Columns folded per loop iteration: fewer loop trips, same arithmetic.
-_UNROLL = 8
+_UNROLL = 4
 
 
 def _column_distance_sq(mask: jnp.ndarray) -> jnp.ndarray:
