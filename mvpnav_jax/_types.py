@@ -38,7 +38,7 @@ class PlannerParams:
       window_radius: half side of the square sliding window of the local solve.
       turn_angle: one TURN_LEFT / TURN_RIGHT (paper's experiments: 30 degrees).
       forward_step: one MOVE_FORWARD (0.25 m).
-      stop_radius: STOP when the goal is this close along the local field.
+      stop_radius: STOP when the agent is this close to g_mid (straight-line distance).
       stg_lookahead: the short-term goal is the best cell within this distance of the agent.
       min_speed: the local solve's front speed near obstacles is ``1 - exp(-k_obstacle d)``, at least this.
     """

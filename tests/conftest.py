@@ -6,7 +6,6 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 from pathlib import Path  # noqa: E402
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from eval.planner_maps import PlannerMap, planner_map  # noqa: E402
@@ -45,7 +44,3 @@ def synthetic_maps() -> list[PlannerMap]:
     from eval.floorplans import house_like_map
 
     return [planner_map(house_like_map(seed), seen_radius=5.0, seed=seed) for seed in (1, 2)]
-
-
-def rng(seed=0):
-    return np.random.default_rng(seed)

@@ -1,4 +1,5 @@
 """Value layers, fusion and the midterm goal: hand-worked formulas, reference parity, sweeps, grads."""
+import dataclasses
 import functools
 import math
 
@@ -30,7 +31,7 @@ def test_semantic_is_clipped_weighted_gaussian_sum():
         [[1.05, 0.05], [3.05, 0.05], [0.0, 0.0]], [[0.4, 0.3], [2.0, 2.0], [1, 1]], [0.8, 0.9, 1.0],
         explored=[False, True, False], capacity=5,
     )
-    ents = ents.__class__(**{**vars(ents), "valid": jnp.array([True, True, False, False, False])})
+    ents = dataclasses.replace(ents, valid=jnp.array([True, True, False, False, False]))
     sem = np.asarray(mj.semantic_attraction(ents, P, GRID))
     xs, ys = (np.asarray(a) for a in GRID.cell_centers())
     X, Y = np.meshgrid(xs, ys)
@@ -60,7 +61,7 @@ def test_directional_layer_formula_and_half_plane():
         want = math.exp(-(dtheta**2) / (2 * P.sigma_theta**2)) if abs(dtheta) <= math.pi / 2 else 0.0
         assert d[i, j] == pytest.approx(want, abs=1e-6)
     behind = np.asarray(mj.directional_layer(pose, heading + math.pi, P, GRID))
-    assert np.all((d > 0) <= (behind == 0) | np.isclose(d, 0))  # the two half planes do not overlap
+    assert not np.any((d > 0) & (behind > 0))  # the two half planes do not overlap
 
 
 def test_traversability_formula():
