@@ -88,28 +88,26 @@ def bench_single_kernels(maps, repeats: int) -> dict:
         "eikonal_distance": _compile_time(eik, cases[0][0], cases[0][1]),
         "distance_transform": _compile_time(edt, cases[0][2].obstacle),
     }
-    for t, s, m in cases:  # warm
-        _block(eik(t, s))
-        _block(edt(m.obstacle))
-    times = {k: [] for k in ("skfmm_order1", "skfmm_order2", "eikonal_distance", "scipy_edt", "distance_transform")}
     max_err = {"eikonal_vs_skfmm1": 0.0, "edt_vs_scipy": 0.0}
+    for t, s, m in cases:
+        got, want = np.asarray(eik(t, s)), ref.travel_time(np.asarray(t), np.asarray(s), c, order=1)
+        fin = np.isfinite(want)
+        max_err["eikonal_vs_skfmm1"] = max(max_err["eikonal_vs_skfmm1"], float(np.abs(got[fin] - want[fin]).max()))
+        got_edt, want_edt = np.asarray(edt(m.obstacle)), ndimage.distance_transform_edt(~m.obstacle) * c
+        max_err["edt_vs_scipy"] = max(max_err["edt_vs_scipy"], float(np.abs(got_edt - want_edt).max()))
+    times = {k: [] for k in ("skfmm_order1", "skfmm_order2", "eikonal_distance", "scipy_edt", "distance_transform")}
     for _ in range(repeats):
         for t, s, m in cases:
             tn, sn = np.asarray(t), np.asarray(s)
             for order in (1, 2):
                 start = time.perf_counter()
-                want = ref.travel_time(tn, sn, c, order=order)
+                ref.travel_time(tn, sn, c, order=order)
                 times[f"skfmm_order{order}"].append(time.perf_counter() - start)
             times["eikonal_distance"].append(_timed(eik, t, s))
             start = time.perf_counter()
-            want_edt = ndimage.distance_transform_edt(~m.obstacle) * c
+            ndimage.distance_transform_edt(~m.obstacle)
             times["scipy_edt"].append(time.perf_counter() - start)
             times["distance_transform"].append(_timed(edt, m.obstacle))
-        got = np.asarray(eik(t, s))
-        want = ref.travel_time(tn, sn, c, order=1)
-        fin = np.isfinite(want)
-        max_err["eikonal_vs_skfmm1"] = max(max_err["eikonal_vs_skfmm1"], float(np.abs(got[fin] - want[fin]).max()))
-        max_err["edt_vs_scipy"] = max(max_err["edt_vs_scipy"], float(np.abs(np.asarray(edt(m.obstacle)) - want_edt).max()))
     med = {k: float(np.median(v)) for k, v in times.items()}
     return {
         "compile_s": compile_s,
