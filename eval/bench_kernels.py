@@ -21,7 +21,7 @@ import mvpnav_jax as mj
 
 from . import reference_planner as ref
 from .floorplans import house_like_map, load_asset_db, load_houses, rasterize_house
-from .planner_maps import PlannerMap, planner_map
+from .planner_maps import PlannerMap, planner_map, random_entities
 
 
 def load_bench_maps(procthor_dir: Path | None, count: int, shape=(480, 480)) -> tuple[list[PlannerMap], str]:
@@ -68,12 +68,8 @@ def _goal_sources(m: PlannerMap, rng) -> np.ndarray:
 
 def _episode(m: PlannerMap, rng, capacity=16):
     """Random scored entities on seen free cells, a heading: one planning-step input."""
-    free = np.argwhere(m.free & ~m.unknown)
     n = int(rng.integers(3, 9))
-    picks = free[rng.choice(len(free), n, replace=False)]
-    centers = np.stack([np.asarray(m.grid.cell_to_world(jnp.asarray(c))) for c in picks])
-    ents = mj.Entities.from_lists(centers, rng.uniform(0.3, 2.0, (n, 2)), rng.uniform(0.1, 1.0, n),
-                                  explored=rng.random(n) < 0.3, capacity=capacity)
+    ents = random_entities(m, rng, n, capacity, explored=rng.random(n) < 0.3)
     return ents, float(m.pose[2] + rng.uniform(-0.5, 0.5))
 
 

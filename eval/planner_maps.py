@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import ndimage
 
-from mvpnav_jax import GridSpec
+from mvpnav_jax import Entities, GridSpec
 
 from .floorplans import Floorplan
 
@@ -46,3 +46,17 @@ def planner_map(fp: Floorplan, seen_radius: float = 4.0, seed: int = 0) -> Plann
     near = np.hypot(ii - cell[0], jj - cell[1]) * fp.cell_size <= seen_radius
     seen = near & (fp.floor | fp.obstacle)
     return PlannerMap(fp.name, grid, fp.obstacle & seen, ~seen, fp.free, pose)
+
+
+def random_entities(m: PlannerMap, rng: np.random.Generator, n: int, capacity: int,
+                    extent=(0.3, 2.0), score=(0.1, 1.0), explored=None) -> Entities:
+    """``n`` entities centred on distinct seen free cells of ``m``, padded to ``capacity``.
+
+    Footprint sides are uniform in ``extent`` (metres), scores uniform in ``score``; ``explored`` is
+    a sequence of ``n`` flags (default all new).
+    """
+    cells = np.argwhere(m.free & ~m.unknown)
+    picks = cells[rng.choice(len(cells), n, replace=False)]
+    centers = np.asarray(m.grid.cell_to_world(picks))
+    return Entities.from_lists(centers, rng.uniform(*extent, (n, 2)), rng.uniform(*score, n),
+                               explored=explored, capacity=capacity)

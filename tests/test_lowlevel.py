@@ -9,6 +9,7 @@ import pytest
 
 import mvpnav_jax as mj
 from eval import reference_planner as ref
+from eval.planner_maps import random_entities
 
 P = mj.PlannerParams()
 
@@ -98,12 +99,8 @@ def test_floor_check_vetoes_forward_moves():
     assert int(blocked.action) in (mj.TURN_LEFT, mj.TURN_RIGHT) and not bool(blocked.floor_ok)
 
 
-def entities_for(m, rng, n=4):
-    free = np.argwhere(m.free & ~m.unknown)
-    picks = free[rng.choice(len(free), n, replace=False)]
-    centers = [m.grid.cell_to_world(jnp.asarray(c)) for c in picks]
-    return mj.Entities.from_lists(np.stack(centers), rng.uniform(0.3, 1.5, (n, 2)), rng.uniform(0.2, 1, n),
-                                  capacity=8)
+def entities_for(m, rng):
+    return random_entities(m, rng, 4, capacity=8, extent=(0.3, 1.5), score=(0.2, 1.0))
 
 
 def test_planning_step_matches_reference_on_houses(house_maps, synthetic_maps):

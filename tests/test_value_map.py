@@ -10,6 +10,7 @@ import pytest
 
 import mvpnav_jax as mj
 from eval import reference_planner as ref
+from eval.planner_maps import random_entities
 
 P = mj.PlannerParams()
 GRID = mj.GridSpec((40, 60), 0.1, (-1.0, -2.0))
@@ -116,11 +117,8 @@ def test_midterm_goal_is_the_argmax_cell_centre():
 def test_matches_reference_on_houses(house_maps):
     rng = np.random.default_rng(7)
     for m in house_maps:
-        free = np.argwhere(m.free & ~m.unknown)
-        picks = free[rng.choice(len(free), 5, replace=False)]
-        centers = [[m.grid.origin[0] + (c[1] + 0.5) * 0.05, m.grid.origin[1] + (c[0] + 0.5) * 0.05] for c in picks]
-        ents = mj.Entities.from_lists(centers, rng.uniform(0.3, 2.0, (5, 2)), rng.uniform(0, 1, 5),
-                                      explored=[True, False, False, True, False], capacity=8)
+        ents = random_entities(m, rng, 5, capacity=8, score=(0.0, 1.0),
+                               explored=[True, False, False, True, False])
         heading = float(m.pose[2]) + 0.3
         for explore in (None, 1.0):
             f = jax.jit(functools.partial(mj.value_layers, grid=m.grid))
