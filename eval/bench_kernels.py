@@ -52,11 +52,14 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - t
 
 
-def _compile_time(jitted, *args) -> float:
-    """Seconds to lower and compile ``jitted`` for ``args`` (not run)."""
+def _compiled(jitted, *args):
+    """``(executable, seconds)``: ``jitted`` lowered and compiled for ``args``, not run.
+
+    The bench calls the executable itself: calling ``jitted`` again would compile a second time.
+    """
     t = time.perf_counter()
-    jitted.lower(*args).compile()
-    return time.perf_counter() - t
+    executable = jitted.lower(*args).compile()
+    return executable, time.perf_counter() - t
 
 
 def _goal_sources(m: PlannerMap, rng) -> np.ndarray:
@@ -78,18 +81,15 @@ def bench_single_kernels(maps, repeats: int) -> dict:
     c = maps[0].grid.cell_size
     rng = np.random.default_rng(0)
     cases = [(jnp.asarray(~m.obstacle), jnp.asarray(_goal_sources(m, rng)), m) for m in maps]
-    eik = jax.jit(functools.partial(mj.eikonal_distance, cell_size=c))
-    edt = jax.jit(functools.partial(mj.distance_transform, cell_size=c))
-    compile_s = {
-        "eikonal_distance": _compile_time(eik, cases[0][0], cases[0][1]),
-        "distance_transform": _compile_time(edt, cases[0][2].obstacle),
-    }
+    eik, eik_s = _compiled(jax.jit(functools.partial(mj.eikonal_distance, cell_size=c)), *cases[0][:2])
+    edt, edt_s = _compiled(jax.jit(functools.partial(mj.distance_transform, cell_size=c)), cases[0][2].obstacle)
+    compile_s = {"eikonal_distance": eik_s, "distance_transform": edt_s}
     max_err = {"eikonal_vs_skfmm1": 0.0, "edt_vs_scipy": 0.0}
     for t, s, m in cases:
         got, want = np.asarray(eik(t, s)), ref.travel_time(np.asarray(t), np.asarray(s), c, order=1)
         fin = np.isfinite(want)
         max_err["eikonal_vs_skfmm1"] = max(max_err["eikonal_vs_skfmm1"], float(np.abs(got[fin] - want[fin]).max()))
-        got_edt, want_edt = np.asarray(edt(m.obstacle)), ndimage.distance_transform_edt(~m.obstacle) * c
+        got_edt, want_edt = np.asarray(edt(m.obstacle)), ref.edt(m.obstacle, c)
         max_err["edt_vs_scipy"] = max(max_err["edt_vs_scipy"], float(np.abs(got_edt - want_edt).max()))
     times = {k: [] for k in ("skfmm_order1", "skfmm_order2", "eikonal_distance", "scipy_edt", "distance_transform")}
     for _ in range(repeats):
@@ -138,11 +138,9 @@ def bench_planning_step(maps, batch_sizes, repeats: int, replan_interval: int, r
         ents = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[e for _, e, _ in eps])
         poses = jnp.asarray(np.stack([m.pose for m, _, _ in eps]))
         heads = jnp.asarray([h for _, _, h in eps], jnp.float32)
-        stage = jax.jit(mj.batched(stage_fn))
-        step = jax.jit(mj.batched(step_fn))
-        c_stage = _compile_time(stage, obs, unk, ents, poses, heads)
+        stage, c_stage = _compiled(jax.jit(mj.batched(stage_fn)), obs, unk, ents, poses, heads)
         plans = _block(stage(obs, unk, ents, poses, heads))
-        c_step = _compile_time(step, obs, plans.field, plans.goal, poses)
+        step, c_step = _compiled(jax.jit(mj.batched(step_fn)), obs, plans.field, plans.goal, poses)
         _block(step(obs, plans.field, plans.goal, poses))
         t_ref, t_stage, t_step = [], [], []
         picks = list(range(min(B, reference_samples)))

@@ -46,8 +46,8 @@ def resolve_strategy(strategy: str = "auto") -> str:
     return "sharded_map" if jax.local_device_count() > 1 else "map"
 
 
-def _pad_batch(args, multiple: int):
-    size = jax.tree_util.tree_leaves(args)[0].shape[0]
+def _pad_batch(args, size: int, multiple: int):
+    """``args`` with the last episode repeated until the batch ``size`` is a multiple of ``multiple``."""
     pad = (-size) % multiple
 
     def pad_leaf(x):
@@ -55,7 +55,7 @@ def _pad_batch(args, multiple: int):
             return x
         return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)
 
-    return jax.tree_util.tree_map(pad_leaf, args), size
+    return jax.tree_util.tree_map(pad_leaf, args)
 
 
 def batched(fn: Callable, strategy: str = "auto") -> Callable:
@@ -87,7 +87,7 @@ def batched(fn: Callable, strategy: str = "auto") -> Callable:
         devices = np.array(jax.local_devices()[:size])
         if devices.size == 1:
             return apply_map(*args)
-        padded, size = _pad_batch(args, devices.size)
+        padded = _pad_batch(args, size, devices.size)
         mesh = Mesh(devices, ("batch",))
         spec = PartitionSpec("batch")
         # check_vma=False: kernels written for one episode build loop carries from constants.

@@ -20,7 +20,7 @@ from ._distance import distance_transform
 from ._eikonal import eikonal_distance
 from ._grid import GridSpec
 from ._types import PlannerParams
-from ._value_map import wrap_angle
+from ._value_map import _FAR, wrap_angle
 
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 
@@ -153,7 +153,7 @@ def floor_check(point: jnp.ndarray, camera: CameraView, floor_height=0.0) -> Flo
 def hazard_speed(d_obstacle: jnp.ndarray, params: PlannerParams) -> jnp.ndarray:
     """``f32[H, W]`` front speed ``max(1 - exp(-k_obstacle d_obs), min_speed)`` from the distance to
     obstacles in metres: the front slows near hazards, so paths keep their distance."""
-    d = jnp.minimum(d_obstacle, 1e4)
+    d = jnp.minimum(d_obstacle, _FAR)
     return jnp.maximum(-jnp.expm1(-params.k_obstacle * d), params.min_speed)
 
 
