@@ -11,13 +11,13 @@ from scipy import ndimage
 
 from eval.floorplans import (
     Floorplan,
-    cell_centres,
     house_like_map,
     load_asset_db,
     load_houses,
     object_footprint,
     rasterize_house,
 )
+from eval.scenes._raster import cell_centres
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 PROCTHOR = SHARED / "scenes" / "procthor"
