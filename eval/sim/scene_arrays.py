@@ -1,0 +1,116 @@
+"""Scenes as device arrays for the renderer, the simulator and the metrics, stacked over scenes.
+
+``stack_scenes`` pads every scene's rasters to one grid shape (rows and columns added at the high
+end, as void: no floor, not navigable) so a batch of episodes in different houses runs in one
+``vmap``. Each scene keeps its own origin; the cell size must be shared.
+
+Legend: ``S`` scenes, ``L`` height bands per cell, ``H, W`` grid, ``M`` object instances + 1.
+Kernels index these arrays element-wise (``arrays.navigable[s, i, j]``) rather than slicing a
+scene out per episode, so a vmapped batch gathers only the cells it reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from eval.scenes import Scene
+
+__all__ = ["SceneArrays", "stack_scenes"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneArrays:
+    """Stacked scene rasters; a pytree whose array fields are leaves and ``cell_size`` is static.
+
+    Attributes:
+      floor: bool[S, H, W], floor cells (the floor plane z = 0 is there).
+      wall: bool[S, H, W], wall cells: a band from 0 to ``wall_height``.
+      door_top: f32[S, H, W], in door openings the lintel's bottom (wall from there to
+        ``wall_height``); 0 elsewhere.
+      wall_height: f32[S].
+      band_instance: i32[S, L, H, W], object instance per band (0 none).
+      band_lo, band_hi: f32[S, L, H, W], the bands' bottom and top heights.
+      instance_category: i32[S, M], category id per instance id (0 for none and padding).
+      navigable: bool[S, H, W], where the agent's centre may be.
+      origin: f32[S, 2], each scene's grid origin (x0, y0).
+      cell_size: metres per cell, shared by all scenes (static).
+    """
+
+    floor: jax.Array
+    wall: jax.Array
+    door_top: jax.Array
+    wall_height: jax.Array
+    band_instance: jax.Array
+    band_lo: jax.Array
+    band_hi: jax.Array
+    instance_category: jax.Array
+    navigable: jax.Array
+    origin: jax.Array
+    cell_size: float = dataclasses.field(metadata=dict(static=True), default=0.05)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The common grid shape ``(H, W)``."""
+        return tuple(self.floor.shape[1:])
+
+    @property
+    def num_scenes(self) -> int:
+        return int(self.floor.shape[0])
+
+
+jax.tree_util.register_dataclass(
+    SceneArrays,
+    data_fields=[f.name for f in dataclasses.fields(SceneArrays) if f.name != "cell_size"],
+    meta_fields=["cell_size"],
+)
+
+
+def _pad(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Zero-pad ``a`` at the high end of every axis up to ``shape``."""
+    return np.pad(a, [(0, t - s) for s, t in zip(a.shape, shape)])
+
+
+def stack_scenes(scenes: list[Scene], shape: tuple[int, int] | None = None) -> SceneArrays:
+    """Stack scenes into one ``SceneArrays``.
+
+    Args:
+      scenes: one or more scenes with the same cell size.
+      shape: the common ``(H, W)``; by default the largest of the scenes' grids.
+
+    Raises:
+      ValueError: no scenes, differing cell sizes, or a scene larger than ``shape`` (named).
+    """
+    if not scenes:
+        raise ValueError("stack_scenes needs at least one scene")
+    cell = scenes[0].grid.cell_size
+    for s in scenes:
+        if abs(s.grid.cell_size - cell) > 1e-9:
+            raise ValueError(f"scene {s.name!r} has cell size {s.grid.cell_size}, not {cell}")
+    H = max(s.grid.shape[0] for s in scenes) if shape is None else shape[0]
+    W = max(s.grid.shape[1] for s in scenes) if shape is None else shape[1]
+    for s in scenes:
+        if s.grid.shape[0] > H or s.grid.shape[1] > W:
+            raise ValueError(f"scene {s.name!r} of shape {s.grid.shape} exceeds {(H, W)}")
+    L = max(s.band_instance.shape[0] for s in scenes)
+    M = max(len(s.objects) for s in scenes) + 1
+
+    def stack(get, dtype, tail=(H, W)):
+        return jnp.asarray(np.stack([_pad(np.asarray(get(s), dtype), tail) for s in scenes]))
+
+    return SceneArrays(
+        floor=stack(lambda s: s.floor, bool),
+        wall=stack(lambda s: s.wall, bool),
+        door_top=stack(lambda s: np.where(s.door, s.door_top, 0.0), np.float32),
+        wall_height=jnp.asarray([s.wall_height for s in scenes], jnp.float32),
+        band_instance=stack(lambda s: s.band_instance, np.int32, (L, H, W)),
+        band_lo=stack(lambda s: s.band_lo, np.float32, (L, H, W)),
+        band_hi=stack(lambda s: s.band_hi, np.float32, (L, H, W)),
+        instance_category=stack(lambda s: s.object_categories(), np.int32, (M,)),
+        navigable=stack(lambda s: s.navigable, bool),
+        origin=jnp.asarray([s.grid.origin for s in scenes], jnp.float32),
+        cell_size=float(cell),
+    )
