@@ -20,8 +20,9 @@ from scipy import ndimage
 import mvpnav_jax as mj
 
 from . import reference_planner as ref
-from .floorplans import house_like_map, load_asset_db, load_houses, rasterize_house
+from .floorplans import house_like_map
 from .planner_maps import PlannerMap, planner_map, random_entities
+from .scenes.procthor import SceneFormatError, house_to_scene, load_asset_db, load_houses
 
 
 def load_bench_maps(procthor_dir: Path | None, count: int, shape=(480, 480)) -> tuple[list[PlannerMap], str]:
@@ -31,10 +32,13 @@ def load_bench_maps(procthor_dir: Path | None, count: int, shape=(480, 480)) -> 
         maps = []
         for name, house in load_houses(procthor_dir / "dev"):
             try:
-                fp = rasterize_house(house, db, cell_size=0.05, shape=shape, name=name)
+                scene = house_to_scene(house, db, name=name, source=str(procthor_dir / "dev"),
+                                       cell_size=0.05, shape=shape)
+            except SceneFormatError:
+                raise
             except ValueError:
                 continue  # a house larger than the grid
-            maps.append(planner_map(fp, seen_radius=4.0, seed=len(maps)))
+            maps.append(planner_map(scene, seen_radius=4.0, seed=len(maps)))
             if len(maps) == count:
                 break
         return maps, f"ProcTHOR houses from {procthor_dir / 'dev'}"

@@ -1,41 +1,24 @@
-"""Top-down occupancy maps from ProcTHOR house layouts, plus a synthetic house-like map.
+"""A synthetic house-like occupancy map (``house_like_map``) and its container, ``Floorplan``.
 
 These maps are test and benchmark inputs for planning kernels (Eikonal solvers, distance
-transforms). Pure numpy (scipy.ndimage only for connectivity checks in ``house_like_map``).
+transforms) where no real houses are at hand; real ProcTHOR houses load as ``Scene``s through
+``eval.scenes.procthor``. Pure numpy (scipy.ndimage for connectivity checks).
 
-Grid convention
----------------
-A grid has shape ``(H, W)``, cell size ``c`` metres and origin ``(x0, y0)``. Cell ``(i, j)``
-covers ``x in [x0 + j*c, x0 + (j+1)*c)`` and ``y in [y0 + i*c, y0 + (i+1)*c)``: rows index y,
-columns index x. Cell centres are at ``(x0 + (j+0.5)c, y0 + (i+0.5)c)``. Every geometric test
-(inside a polygon, near a segment) is evaluated at cell centres.
-
-ProcTHOR is y-up; the floor plane maps as project x = ProcTHOR x, project y = ProcTHOR z.
+Grid convention: as ``mvpnav_jax.GridSpec``: a grid has shape ``(H, W)``, cell size ``c`` metres
+and origin ``(x0, y0)``; cell ``(i, j)`` covers ``x in [x0 + j*c, x0 + (j+1)*c)`` and
+``y in [y0 + i*c, y0 + (i+1)*c)``: rows index y, columns index x.
 """
 
 from __future__ import annotations
 
-import gzip
-import json
-import re
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-from .scenes._raster import polygon_mask, segment_mask
+from mvpnav_jax import GridSpec
 
-__all__ = [
-    "Floorplan",
-    "load_asset_db",
-    "load_houses",
-    "object_footprint",
-    "rasterize_house",
-    "house_like_map",
-]
-
-_EPS = 1e-9
+__all__ = ["Floorplan", "house_like_map"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,11 +27,10 @@ class Floorplan:
 
     Attributes:
         floor: bool[H, W], True where the cell centre lies inside some room's floor polygon.
-        obstacle: bool[H, W], True for walls (minus door openings) and floor objects' footprints.
-            May be True outside the floor (e.g. the outer half of exterior walls).
+        obstacle: bool[H, W], True for walls (minus door openings) and furniture.
         cell_size: cell edge length in metres.
         origin: (x0, y0), world coordinates of the grid corner (lower x, lower y).
-        name: a label, e.g. ``"house_0"`` or ``"hallway_houses[3]"``.
+        name: a label, e.g. ``"house_like_3"``.
     """
 
     floor: np.ndarray
@@ -72,326 +54,14 @@ class Floorplan:
         return self.floor.shape
 
     @property
+    def grid(self) -> GridSpec:
+        """The grid the rasters lie on."""
+        return GridSpec(self.shape, self.cell_size, self.origin)
+
+    @property
     def free(self) -> np.ndarray:
         """bool[H, W]: traversable cells, ``floor & ~obstacle``."""
         return self.floor & ~self.obstacle
-
-
-# --------------------------------------------------------------------------------------------
-# Rasterisation primitives (all evaluated at cell centres)
-# --------------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------------
-# Loading
-# --------------------------------------------------------------------------------------------
-
-
-def load_asset_db(path) -> dict[str, dict]:
-    """Load a ProcTHOR asset database (objectType -> list of assets).
-
-    Returns:
-        assetId -> {"objectType": str, "boundingBox": {"x", "y", "z"}} (sizes in metres).
-    """
-    with open(path) as f:
-        db = json.load(f)
-    out = {}
-    for object_type, assets in db.items():
-        for asset in assets:
-            out[asset["assetId"]] = {
-                "objectType": asset.get("objectType", object_type),
-                "boundingBox": dict(asset["boundingBox"]),
-            }
-    return out
-
-
-def _natural_key(path: Path):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
-
-
-def _stem(path: Path) -> str:
-    name = path.name
-    for suffix in (".jsonl.gz", ".json.gz", ".jsonl", ".json"):
-        if name.endswith(suffix):
-            return name[: -len(suffix)]
-    return path.stem
-
-
-def load_houses(path) -> list[tuple[str, dict]]:
-    """Load ProcTHOR houses.
-
-    Args:
-        path: a house ``.json`` (one dict), a ``.json`` holding a list of houses, a ``.jsonl``
-            or ``.jsonl.gz`` (one house per line), or a folder of such files (read in natural
-            name order, so house_2 comes before house_10).
-
-    Returns:
-        [(name, house)]: a single-house file gives its stem (``"house_0"``); a list or lines
-        file gives ``"stem[k]"`` (``"hallway_houses[3]"``).
-    """
-    path = Path(path)
-    if path.is_dir():
-        files = [
-            p
-            for p in path.iterdir()
-            if p.is_file() and p.name.endswith((".json", ".jsonl", ".jsonl.gz"))
-        ]
-        return [item for p in sorted(files, key=_natural_key) for item in load_houses(p)]
-
-    stem = _stem(path)
-    if path.name.endswith((".jsonl", ".jsonl.gz")):
-        opener = gzip.open if path.name.endswith(".gz") else open
-        with opener(path, "rt") as f:
-            houses = [json.loads(line) for line in f if line.strip()]
-        return [(f"{stem}[{k}]", h) for k, h in enumerate(houses)]
-
-    with open(path) as f:
-        data = json.load(f)
-    if isinstance(data, list):
-        return [(f"{stem}[{k}]", h) for k, h in enumerate(data)]
-    if isinstance(data, dict):
-        return [(stem, data)]
-    raise ValueError(f"{path}: expected a house or a list of houses, got {type(data).__name__}")
-
-
-# --------------------------------------------------------------------------------------------
-# ProcTHOR geometry
-# --------------------------------------------------------------------------------------------
-
-
-def _xz(points) -> np.ndarray:
-    """ProcTHOR points [{x, y, z}] -> float[N, 2] of (x, z) = project (x, y)."""
-    return np.array([(p["x"], p["z"]) for p in points], dtype=float)
-
-
-def _wall_base(wall: dict, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """The wall's base segment: its two polygon corners with y == 0, in polygon order.
-
-    Returns:
-        (a, b): float[2] each; ``a`` is the wall's first base corner, from which door
-        holePolygon x coordinates are measured.
-    """
-    base = [p for p in wall["polygon"] if abs(p["y"]) < 1e-6]
-    if len(base) != 2:
-        raise ValueError(f"house {name!r}: wall {wall.get('id')!r} has {len(base)} base corners")
-    a, b = _xz(base)
-    return a, b
-
-
-def _euler_matrix(rotation: dict) -> np.ndarray:
-    """Unity rotation matrix for Euler angles in degrees (applied z, then x, then y).
-
-    Returns:
-        float[3, 3] acting on column vectors (x, y, z). For a pure y rotation by t degrees,
-        x' = x cos t + z sin t, z' = -x sin t + z cos t: clockwise seen from above (+y) in
-        the x-z plane when x points right and z points up.
-    """
-    ax, ay, az = (np.radians(rotation.get(k, 0.0)) for k in ("x", "y", "z"))
-    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return ry @ rx @ rz
-
-
-def _convex_hull(points: np.ndarray) -> np.ndarray:
-    """Convex hull (Andrew's monotone chain), counter-clockwise.
-
-    Args:
-        points: float[N, 2].
-
-    Returns:
-        float[K, 2] hull vertices (K may be < 3 for degenerate input).
-    """
-    pts = np.unique(np.round(points, 9), axis=0)  # sorted by x, then y
-    if len(pts) < 3:
-        return pts
-
-    def half(seq):
-        chain = []
-        for p in seq:
-            while len(chain) >= 2:
-                o, q = chain[-2], chain[-1]
-                if (q[0] - o[0]) * (p[1] - o[1]) - (q[1] - o[1]) * (p[0] - o[0]) > 0:
-                    break
-                chain.pop()
-            chain.append(p)
-        return chain[:-1]
-
-    return np.array(half(pts) + half(pts[::-1]))
-
-
-def object_footprint(obj: dict, asset: dict) -> tuple[np.ndarray, float, float]:
-    """Top-down footprint of an object's rotated bounding box.
-
-    The box (asset boundingBox x, y, z sizes) is centred on ``obj["position"]`` and rotated by
-    ``obj["rotation"]`` (Unity Euler degrees). With only a y rotation, the footprint is the
-    x-by-z rectangle rotated by rotation.y (see ``_euler_matrix``); objects tilted about x or z
-    (e.g. a baseball bat lying on the floor) get the hull of their rotated box's projection.
-
-    Returns:
-        (polygon, base, height): float[K, 2] convex footprint in project (x, y); the box's
-        lowest point above the floor and its vertical extent, metres.
-    """
-    bb = asset["boundingBox"]
-    half = 0.5 * np.array([bb["x"], bb["y"], bb["z"]], dtype=float)
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    corners = (signs * half) @ _euler_matrix(obj.get("rotation", {})).T  # [8, 3] offsets
-    pos = obj["position"]
-    centre = np.array([pos["x"], pos["y"], pos["z"]], dtype=float)
-    corners = corners + centre
-    polygon = _convex_hull(corners[:, [0, 2]])
-    base = float(corners[:, 1].min())
-    height = float(np.ptp(corners[:, 1]))
-    return polygon, base, height
-
-
-# --------------------------------------------------------------------------------------------
-# ProcTHOR house -> Floorplan
-# --------------------------------------------------------------------------------------------
-
-
-def _fit_grid(floor_polys, shape, cell_size, wall_thickness, name):
-    """Origin that centres the floor's bounding box in the grid.
-
-    Raises:
-        ValueError: the floor plus half a wall on each side does not fit in ``shape``.
-    """
-    pts = np.concatenate(floor_polys)
-    lo, hi = pts.min(0), pts.max(0)
-    need = hi - lo + wall_thickness  # walls stick out by half their thickness on each side
-    H, W = shape
-    have = np.array([W * cell_size, H * cell_size])
-    if np.any(need > have + _EPS):
-        raise ValueError(
-            f"house {name!r} does not fit: it needs {need[0]:.2f} x {need[1]:.2f} m (x by y, "
-            f"walls included) but the grid {shape} at {cell_size} m covers {have[0]:.2f} x "
-            f"{have[1]:.2f} m"
-        )
-    centre = 0.5 * (lo + hi)
-    return (float(centre[0] - 0.5 * have[0]), float(centre[1] - 0.5 * have[1]))
-
-
-def _door_openings(house: dict, walls_by_id: dict, name: str):
-    """World-space door openings.
-
-    For each door, the opening runs from holePolygon[0].x to holePolygon[1].x measured along
-    ``wall0`` from its first base corner. (``wall1`` is the same wall seen from the other room;
-    its base runs the other way, so the span is taken from ``wall0`` only and then cut from
-    every wall on that line.)
-
-    Raises:
-        ValueError: a door's wall0 is not among the house's walls.
-
-    Returns:
-        [(p0, p1)]: float[2] end points of each opening on the wall's base line.
-    """
-    openings = []
-    for door in house.get("doors", []):
-        wall = walls_by_id.get(door.get("wall0"))
-        if wall is None:
-            raise ValueError(
-                f"house {name!r}: door {door.get('id')!r} is in unknown wall {door.get('wall0')!r}"
-            )
-        a, b = _wall_base(wall, name)
-        u = (b - a) / max(float(np.hypot(*(b - a))), _EPS)
-        s0, s1 = sorted((door["holePolygon"][0]["x"], door["holePolygon"][1]["x"]))
-        openings.append((a + s0 * u, a + s1 * u))
-    return openings
-
-
-def _collinear(a, b, p0, p1, tol=1e-3) -> bool:
-    """Whether segment a-b lies on the line through p0-p1 (within ``tol`` metres)."""
-    u = (p1 - p0) / max(float(np.hypot(*(p1 - p0))), _EPS)
-    cross = lambda q: abs((q[0] - p0[0]) * u[1] - (q[1] - p0[1]) * u[0])  # noqa: E731
-    return cross(a) < tol and cross(b) < tol
-
-
-def rasterize_house(
-    house: dict,
-    asset_db: dict,
-    *,
-    cell_size: float = 0.05,
-    shape: tuple[int, int] = (480, 480),
-    name: str = "house",
-    wall_thickness: float = 0.1,
-    skip_unknown_assets: bool = False,
-    min_object_height: float = 0.05,
-    max_object_base: float = 0.3,
-) -> Floorplan:
-    """Rasterise a ProcTHOR house into a top-down occupancy grid.
-
-    The grid's origin is chosen so the floor's bounding box is centred in ``shape``.
-
-    - floor: union of ``rooms[].floorPolygon`` (cell centres, even-odd rule).
-    - walls: each wall's base segment, cells within ``wall_thickness / 2`` of it. Walls marked
-      ``"empty": true`` are open connections between rooms (no wall) and are skipped. Door openings
-      (see ``_door_openings``) are cut from the walls lying on the door's line; perpendicular
-      walls meeting there stay whole. Windows do not cut walls.
-    - objects: each top-level object's rotated bounding-box footprint (``object_footprint``).
-      ``children`` (things resting on a parent) are ignored. Objects less than
-      ``min_object_height`` tall (rugs) or whose lowest point is above ``max_object_base``
-      (wall-mounted paintings and TVs, things standing on furniture) are not floor obstacles.
-
-    Args:
-        house: a ProcTHOR house dict.
-        asset_db: from ``load_asset_db``: assetId -> {"objectType", "boundingBox"}.
-        cell_size: metres per cell.
-        shape: (H, W).
-        name: label for the result and for error messages.
-        wall_thickness: metres.
-        skip_unknown_assets: ignore objects whose assetId is not in ``asset_db`` instead of
-            raising.
-        min_object_height, max_object_base: metres, see above.
-
-    Returns:
-        Floorplan with floor and obstacle bool[H, W].
-
-    Raises:
-        ValueError: no rooms / empty floor, or the house does not fit in ``shape``.
-        KeyError: an object's assetId is unknown and ``skip_unknown_assets`` is False.
-    """
-    rooms = house.get("rooms") or []
-    floor_polys = [_xz(room["floorPolygon"]) for room in rooms if room.get("floorPolygon")]
-    if not floor_polys:
-        raise ValueError(f"house {name!r} has no rooms with a floor polygon")
-    origin = _fit_grid(floor_polys, shape, cell_size, wall_thickness, name)
-    grid = (shape, cell_size, origin)
-
-    floor = np.zeros(shape, dtype=bool)
-    for poly in floor_polys:
-        floor |= polygon_mask(poly, *grid)
-    if not floor.any():
-        raise ValueError(f"house {name!r}: its floor polygons cover no cell centre")
-
-    walls = house.get("walls") or []
-    openings = _door_openings(house, {w["id"]: w for w in walls}, name)
-    radius = 0.5 * wall_thickness
-    obstacle = np.zeros(shape, dtype=bool)
-    for wall in walls:
-        if wall.get("empty"):
-            continue  # an open connection between two rooms: no physical wall
-        a, b = _wall_base(wall, name)
-        band = segment_mask(a, b, radius, *grid)
-        for p0, p1 in openings:
-            if _collinear(a, b, p0, p1):
-                band &= ~segment_mask(p0, p1, radius, *grid, round_caps=False)
-        obstacle |= band
-
-    for obj in house.get("objects", []):
-        asset = asset_db.get(obj["assetId"])
-        if asset is None:
-            if skip_unknown_assets:
-                continue
-            raise KeyError(f"house {name!r}: unknown assetId {obj['assetId']!r}")
-        polygon, base, height = object_footprint(obj, asset)
-        if height < min_object_height or base > max_object_base:
-            continue
-        obstacle |= polygon_mask(polygon, *grid)
-
-    return Floorplan(
-        floor=floor, obstacle=obstacle, cell_size=float(cell_size), origin=origin, name=name
-    )
 
 
 # --------------------------------------------------------------------------------------------

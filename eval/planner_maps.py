@@ -1,4 +1,4 @@
-"""Mid-episode planner inputs built from a floor plan: what an agent has seen so far, and where it is.
+"""Mid-episode planner inputs built from a map: what an agent has seen so far, and where it is.
 
 Used as realistic inputs by the kernel tests and ``mvpnav bench kernels``. The agent stands on a
 free cell; it has seen the floor plan within ``seen_radius`` metres (no line of sight, a simple
@@ -14,6 +14,7 @@ from scipy import ndimage
 from mvpnav_jax import Entities, GridSpec
 
 from .floorplans import Floorplan
+from .scenes import Scene
 
 
 class PlannerMap(NamedTuple):
@@ -32,18 +33,17 @@ def free_cell_far_from_walls(free: np.ndarray, rng: np.random.Generator) -> np.n
     return ok[rng.integers(len(ok))]
 
 
-def planner_map(fp: Floorplan, seen_radius: float = 4.0, seed: int = 0) -> PlannerMap:
-    """A partial map of ``fp`` around a random start (see the module docstring)."""
+def planner_map(fp: Scene | Floorplan, seen_radius: float = 4.0, seed: int = 0) -> PlannerMap:
+    """A partial map of ``fp`` (a Scene, or a Floorplan from ``house_like_map``) around a random
+    start (see the module docstring)."""
     rng = np.random.default_rng(seed)
-    grid = GridSpec(fp.floor.shape, fp.cell_size, fp.origin)
+    grid = fp.grid
+    c, (x0, y0) = grid.cell_size, grid.origin
     cell = free_cell_far_from_walls(fp.free, rng)
     yaw = rng.uniform(-np.pi, np.pi)
-    pose = np.array(
-        [fp.origin[0] + (cell[1] + 0.5) * fp.cell_size, fp.origin[1] + (cell[0] + 0.5) * fp.cell_size, yaw],
-        np.float32,
-    )
-    ii, jj = np.indices(fp.floor.shape)
-    near = np.hypot(ii - cell[0], jj - cell[1]) * fp.cell_size <= seen_radius
+    pose = np.array([x0 + (cell[1] + 0.5) * c, y0 + (cell[0] + 0.5) * c, yaw], np.float32)
+    ii, jj = np.indices(grid.shape)
+    near = np.hypot(ii - cell[0], jj - cell[1]) * c <= seen_radius
     seen = near & (fp.floor | fp.obstacle)
     return PlannerMap(fp.name, grid, fp.obstacle & seen, ~seen, fp.free, pose)
 

@@ -19,24 +19,21 @@ def procthor_available() -> bool:
 
 
 @pytest.fixture(scope="session")
-def procthor_floorplans():
-    """Rasterised ProcTHOR dev houses, 480x480 at 5 cm (a few, to keep the suite quick)."""
+def procthor_scenes():
+    """ProcTHOR dev houses as Scenes, 480x480 at 5 cm (a few, to keep the suite quick)."""
     if not procthor_available():
         pytest.skip(f"ProcTHOR houses not found under {PROCTHOR}")
-    from eval.floorplans import load_asset_db, load_houses, rasterize_house
+    from eval.scenes.procthor import load_asset_db, load_procthor
 
     db = load_asset_db(PROCTHOR / "asset-database.json")
-    out = []
-    for name in ("house_0", "house_7", "house_13"):
-        (house_name, house), = load_houses(PROCTHOR / "dev" / f"{name}.json")
-        out.append(rasterize_house(house, db, cell_size=0.05, shape=(480, 480), name=house_name))
-    return out
+    return [load_procthor(PROCTHOR / "dev" / f"{name}.json", db, shape=(480, 480))[0][0]
+            for name in ("house_0", "house_7", "house_13")]
 
 
 @pytest.fixture(scope="session")
-def house_maps(procthor_floorplans) -> list[PlannerMap]:
+def house_maps(procthor_scenes) -> list[PlannerMap]:
     """Mid-episode planner maps on real houses: seen within 4 m of the agent, the rest unknown."""
-    return [planner_map(fp, seen_radius=4.0, seed=i) for i, fp in enumerate(procthor_floorplans)]
+    return [planner_map(scene, seen_radius=4.0, seed=i) for i, scene in enumerate(procthor_scenes)]
 
 
 @pytest.fixture(scope="session")
