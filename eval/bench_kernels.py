@@ -20,7 +20,6 @@ from scipy import ndimage
 import mvpnav_jax as mj
 
 from . import reference_planner as ref
-from .floorplans import house_like_map
 from .planner_maps import PlannerMap, planner_map, random_entities
 from .scenes.procthor import SceneFormatError, house_to_scene, load_asset_db, load_houses
 
@@ -42,8 +41,11 @@ def load_bench_maps(procthor_dir: Path | None, count: int, shape=(480, 480)) -> 
             if len(maps) == count:
                 break
         return maps, f"ProcTHOR houses from {procthor_dir / 'dev'}"
-    maps = [planner_map(house_like_map(s, shape), seen_radius=5.0, seed=s) for s in range(count)]
-    return maps, "house-like generated maps (ProcTHOR houses not found)"
+    from .scenes.procedural import generate_house
+
+    maps = [planner_map(generate_house(s, num_rooms=6).centred(shape), seen_radius=5.0, seed=s)
+            for s in range(count)]
+    return maps, "procedural houses (ProcTHOR houses not found)"
 
 
 def _block(x):

@@ -13,7 +13,6 @@ from scipy import ndimage
 
 from mvpnav_jax import Entities, GridSpec
 
-from .floorplans import Floorplan
 from .scenes import Scene
 
 
@@ -33,9 +32,8 @@ def free_cell_far_from_walls(free: np.ndarray, rng: np.random.Generator) -> np.n
     return ok[rng.integers(len(ok))]
 
 
-def planner_map(fp: Scene | Floorplan, seen_radius: float = 4.0, seed: int = 0) -> PlannerMap:
-    """A partial map of ``fp`` (a Scene, or a Floorplan from ``house_like_map``) around a random
-    start (see the module docstring)."""
+def planner_map(fp: Scene, seen_radius: float = 4.0, seed: int = 0) -> PlannerMap:
+    """A partial map of the scene ``fp`` around a random start (see the module docstring)."""
     rng = np.random.default_rng(seed)
     grid = fp.grid
     c, (x0, y0) = grid.cell_size, grid.origin

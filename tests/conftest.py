@@ -38,6 +38,8 @@ def house_maps(procthor_scenes) -> list[PlannerMap]:
 
 @pytest.fixture(scope="session")
 def synthetic_maps() -> list[PlannerMap]:
-    from eval.floorplans import house_like_map
+    """Procedural houses, 480x480 at 5 cm."""
+    from eval.scenes.procedural import generate_house
 
-    return [planner_map(house_like_map(seed), seen_radius=5.0, seed=seed) for seed in (1, 2)]
+    return [planner_map(generate_house(seed, num_rooms=6).centred((480, 480)), seen_radius=5.0,
+                        seed=seed) for seed in (1, 2)]

@@ -224,17 +224,17 @@ def test_house_fields_match_skfmm():
                             category)
 
 
-def test_geodesic_distance_matches_skfmm_on_a_house_like_map():
-    from eval.floorplans import house_like_map
+def test_geodesic_distance_matches_skfmm_on_a_procedural_house():
+    from eval.scenes.procedural import generate_house
 
-    fp = house_like_map(3)
+    fp = generate_house(3)
     free = fp.free
     cells = np.argwhere(free)
     centre = cells[np.random.default_rng(0).integers(len(cells))]
     ii, jj = np.indices(free.shape)
     sources = free & (np.hypot(ii - centre[0], jj - centre[1]) <= 20)  # a 1 m view point disc
-    got = E.geodesic_distance(free, sources, fp.cell_size)
-    assert_fields_match(got, ref.travel_time(free, sources, fp.cell_size, order=1), fp.name)
+    got = E.geodesic_distance(free, sources, fp.grid.cell_size)
+    assert_fields_match(got, ref.travel_time(free, sources, fp.grid.cell_size, order=1), fp.name)
 
 
 def test_largest_component_is_four_connected():

@@ -5,6 +5,6 @@ rasters the renderer, simulator and episode sampler read. ``vocabulary`` names t
 """
 
 from . import vocabulary
-from ._scene import Door, Room, Scene, SceneObject, Wall, fit_grid
+from ._scene import Door, Room, Scene, SceneObject, Wall, centred_grid, fit_grid
 
-__all__ = ["Door", "Room", "Scene", "SceneObject", "Wall", "fit_grid", "vocabulary"]
+__all__ = ["Door", "Room", "Scene", "SceneObject", "Wall", "centred_grid", "fit_grid", "vocabulary"]

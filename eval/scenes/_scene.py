@@ -22,7 +22,7 @@ from mvpnav_jax import GridSpec
 from ._raster import box_corners, polygon_mask, segment_mask
 from .vocabulary import CATEGORIES, category_id
 
-__all__ = ["Room", "Wall", "Door", "SceneObject", "Scene", "fit_grid"]
+__all__ = ["Room", "Wall", "Door", "SceneObject", "Scene", "fit_grid", "centred_grid"]
 
 AGENT_RADIUS = 0.18  # HM3D ObjectNav agent (habitat-lab objectnav_hm3d.yaml)
 AGENT_HEIGHT = 0.88
@@ -103,6 +103,25 @@ def fit_grid(points: np.ndarray, cell_size: float = 0.05, margin: float = 0.5,
     centre = 0.5 * (lo + hi)
     origin = centre - 0.5 * cells * cell_size
     return GridSpec((int(cells[1]), int(cells[0])), cell_size, (float(origin[0]), float(origin[1])))
+
+
+def centred_grid(points: np.ndarray, shape, cell_size: float, name: str,
+                 margin: float = 0.1) -> GridSpec:
+    """A grid of ``shape`` (H, W) with the bounding box of ``points`` float[N, 2] at its centre.
+
+    Raises:
+      ValueError: the box plus ``margin`` metres (half a wall on each side) does not fit; the
+        message names the scene ``name`` and both sizes.
+    """
+    lo, hi = np.min(points, 0), np.max(points, 0)
+    need = hi - lo + margin
+    have = np.array([shape[1], shape[0]]) * cell_size
+    if np.any(need > have + 1e-9):
+        raise ValueError(f"house {name!r} does not fit: it needs {need[0]:.2f} x {need[1]:.2f} m "
+                         f"(x by y, walls included) but the grid {tuple(shape)} at {cell_size} m "
+                         f"covers {have[0]:.2f} x {have[1]:.2f} m")
+    origin = 0.5 * (lo + hi) - 0.5 * have
+    return GridSpec(tuple(shape), cell_size, (float(origin[0]), float(origin[1])))
 
 
 def _collinear(a, b, p, q, tol=1e-3) -> bool:
@@ -244,6 +263,16 @@ class Scene:
                    floor=floor, wall=wall, door=door, door_top=door_top, room=room,
                    band_instance=band_instance, band_lo=band_lo, band_hi=band_hi,
                    obstacle=obstacle, navigable=navigable, dropped_bands=dropped)
+
+    def centred(self, shape) -> "Scene":
+        """The same house rasterised on a grid of ``shape`` (H, W) with its floor at the centre
+        (``centred_grid``), e.g. to give a batch of houses one planner grid."""
+        pts = np.concatenate([r.polygon for r in self.rooms])
+        margin = max((w.thickness for w in self.walls), default=0.0)
+        grid = centred_grid(pts, shape, self.grid.cell_size, self.name, margin)
+        return Scene.build(self.name, self.rooms, self.walls, self.doors, self.objects, grid=grid,
+                           agent_radius=self.agent_radius, agent_height=self.agent_height,
+                           max_bands=self.band_instance.shape[0])
 
     # ------------------------------------------------------------------ derived views
 

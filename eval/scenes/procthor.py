@@ -37,7 +37,7 @@ import numpy as np
 from mvpnav_jax import GridSpec
 
 from ._raster import _inside_even_odd
-from ._scene import Door, Room, Scene, SceneObject, Wall
+from ._scene import Door, Room, Scene, SceneObject, Wall, centred_grid
 from .vocabulary import procthor_category
 
 __all__ = [
@@ -388,24 +388,6 @@ def _objects(house: dict, asset_db: dict, rooms: list[Room], skip_unknown: bool,
 # ------------------------------------------------------------------------------ scenes
 
 
-def _centred_grid(rooms: list[Room], shape, cell_size: float, name: str) -> GridSpec:
-    """A grid of ``shape`` (H, W) with the floor's bounding box at its centre.
-
-    Raises:
-      ValueError: the floor plus half a wall on each side does not fit.
-    """
-    pts = np.concatenate([r.polygon for r in rooms])
-    lo, hi = pts.min(0), pts.max(0)
-    need = hi - lo + WALL_THICKNESS
-    have = np.array([shape[1], shape[0]]) * cell_size
-    if np.any(need > have + 1e-9):
-        raise ValueError(f"house {name!r} does not fit: it needs {need[0]:.2f} x {need[1]:.2f} m "
-                         f"(x by y, walls included) but the grid {tuple(shape)} at {cell_size} m "
-                         f"covers {have[0]:.2f} x {have[1]:.2f} m")
-    origin = 0.5 * (lo + hi) - 0.5 * have
-    return GridSpec(tuple(shape), cell_size, (float(origin[0]), float(origin[1])))
-
-
 def house_to_scene(house: dict, asset_db: dict, *, name: str, source: str = "<dict>",
                    cell_size: float = 0.05, grid: GridSpec | None = None, shape=None,
                    skip_unknown_assets: bool = False) -> Scene:
@@ -440,7 +422,8 @@ def house_to_scene(house: dict, asset_db: dict, *, name: str, source: str = "<di
     doors = _doors(house, bases, ids, w)
     objects = _objects(house, asset_db, rooms, skip_unknown_assets, w)
     if shape is not None:
-        grid = _centred_grid(rooms, shape, cell_size, name)
+        grid = centred_grid(np.concatenate([r.polygon for r in rooms]), shape, cell_size, name,
+                            WALL_THICKNESS)
     try:
         return Scene.build(name, rooms, walls, doors, objects, grid=grid, cell_size=cell_size)
     except ValueError as err:
