@@ -40,6 +40,7 @@ __all__ = [
     "SUCCESS_DISTANCE",
     "EpisodeMetrics",
     "distance_to_goal",
+    "field_at",
     "path_length",
     "success",
     "spl",
@@ -62,7 +63,7 @@ class EpisodeMetrics(NamedTuple):
     soft_spl: jnp.ndarray
 
 
-def _lookup(fields, index, xy, origin, cell_size) -> jnp.ndarray:
+def field_at(fields, index, xy, origin, cell_size) -> jnp.ndarray:
     """``f32[...]``: ``fields[index]`` in the cells containing ``xy`` f32[..., 2], for grids with
     corner ``origin`` f32[..., 2] and ``cell_size``; +inf off the grid. ``fields`` is f32[C, H, W],
     ``index`` i32[...]. The cell rule is the simulator's (``eval.sim.simulator.is_navigable``), so
@@ -80,7 +81,7 @@ def _lookup(fields, index, xy, origin, cell_size) -> jnp.ndarray:
 def distance_to_goal(field: jnp.ndarray, xy: jnp.ndarray, grid: GridSpec) -> jnp.ndarray:
     """``f32[...]``: DistanceToGoal, the goal ``field`` f32[H, W] in the cells containing ``xy``
     f32[..., 2] (world metres); +inf off the grid. ``grid`` is static."""
-    return _lookup(jnp.asarray(field)[None], 0, xy, grid.origin, grid.cell_size)
+    return field_at(jnp.asarray(field)[None], 0, xy, grid.origin, grid.cell_size)
 
 
 def path_length(trajectory: jnp.ndarray, valid: jnp.ndarray | None = None) -> jnp.ndarray:
@@ -175,7 +176,7 @@ def batch_metrics(fields, origins, field_index, final_xy, stopped, start_distanc
     Returns:
       :class:`EpisodeMetrics` of ``[B]`` arrays.
     """
-    d = _lookup(fields, field_index, final_xy, jnp.asarray(origins)[field_index], cell_size)
+    d = field_at(fields, field_index, final_xy, jnp.asarray(origins)[field_index], cell_size)
     return metrics_from_distance(d, stopped, start_distance, path_length, success_distance)
 
 

@@ -790,7 +790,7 @@ def _living_room(room: _Room, rng, house: dict) -> None:
     core = None
     tries = [(size, v) for size in ((sw, tw), (1.5, 1.0)) for v in variants]  # then a loveseat
     for (sw, tw), (table, armchair, shift) in tries:
-        mid, q_table = 0.5 * sw, sd + 0.45
+        mid, q_table = 0.5 * sw, sd + 0.3  # knee room, too narrow to walk: no sliver passage
         parts = [_Part("sofa", (0, 0), (sw, sd), sh, zone=0.45 if table else 1.0, essential=True),
                  _Part("tv_stand", (mid + shift - 0.5 * tw, 0), (mid + shift + 0.5 * tw, td), th,
                        frame=1, essential=True)]
