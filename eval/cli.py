@@ -7,6 +7,16 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_PROCTHOR = REPO.parent / "shared" / "scenes" / "procthor"
+DEFAULT_ASSET_DB = DEFAULT_PROCTHOR / "asset-database.json"
+
+
+def _scene_source_args(p: argparse.ArgumentParser, default: str | None = "procedural") -> None:
+    kw = {"default": default} if default is not None else {}
+    p.add_argument("--scenes" if default is not None else "scenes", **kw,
+                   help="procedural[:N], a ProcTHOR file or folder, *.scene.json or .glb files")
+    p.add_argument("--asset-db", type=Path,
+                   default=DEFAULT_ASSET_DB if DEFAULT_ASSET_DB.exists() else None,
+                   help="ProcTHOR asset database (default: %(default)s)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -25,11 +35,46 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("--reference-samples", type=int, default=8,
                    help="episodes of each batch the sequential reference loop is timed on")
     k.add_argument("--out", type=Path, default=Path("bench-results/kernels.json"))
+    sim = bench_sub.add_parser("sim", help="rendered frames and simulator steps per second")
+    _scene_source_args(sim)
+    sim.add_argument("--num-scenes", type=int, default=4, help="houses (procedural)")
+    sim.add_argument("--batch-sizes", default="1,16,64", help="comma-separated batch sizes")
+    sim.add_argument("--repeats", type=int, default=5, help="repeats; medians are reported")
+    sim.add_argument("--out", type=Path, default=Path("bench-results/sim.json"))
+
+    scenes = sub.add_parser("scenes", help="look at, generate and convert houses")
+    scenes_sub = scenes.add_subparsers(dest="action", required=True)
+    show = scenes_sub.add_parser("show", help="draw a house from above and a first-person view")
+    _scene_source_args(show)
+    show.add_argument("--scene", default="0", help="scene name or index (default: the first)")
+    show.add_argument("--episodes", type=int, default=8, help="episodes drawn on the map")
+    show.add_argument("--seed", type=int, default=0)
+    show.add_argument("--out", type=Path, default=Path("scene-views"))
+    gen = scenes_sub.add_parser("generate", help="write procedural houses as Scenes (and GLBs)")
+    gen.add_argument("--n", type=int, default=10, help="number of houses")
+    gen.add_argument("--seed", type=int, default=0, help="seed of the first house")
+    gen.add_argument("--out", type=Path, required=True)
+    gen.add_argument("--glb", action="store_true", help="also write each house as a labelled GLB")
+    conv = scenes_sub.add_parser("convert", help="convert houses to Scenes (and GLBs)")
+    _scene_source_args(conv, default=None)
+    conv.add_argument("--out", type=Path, required=True)
+    conv.add_argument("--glb", action="store_true", help="also write each house as a labelled GLB")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    """Run a command; a bad input (file, key or value) prints its message and returns 2."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return _run(args)
+    except (ValueError, KeyError, FileNotFoundError) as err:
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"mvpnav: error: {message}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.command == "bench" and args.target == "kernels":
         from mvpnav_jax import configure_host_devices
 
@@ -39,6 +84,20 @@ def main(argv: list[str] | None = None) -> int:
         sizes = tuple(int(b) for b in args.batch_sizes.split(","))
         bench_kernels.run(args.procthor, args.out, args.maps, args.repeats, sizes,
                           args.replan_interval, args.reference_samples)
+    elif args.command == "bench" and args.target == "sim":
+        from . import bench_sim
+
+        sizes = tuple(int(b) for b in args.batch_sizes.split(","))
+        bench_sim.run(args.scenes, args.asset_db, args.num_scenes, sizes, args.repeats, args.out)
+    elif args.command == "scenes":
+        from . import scene_commands as sc
+
+        if args.action == "show":
+            sc.show(args.scenes, args.asset_db, args.scene, args.episodes, args.seed, args.out)
+        elif args.action == "generate":
+            sc.generate(args.n, args.seed, args.out, args.glb)
+        else:
+            sc.convert(args.scenes, args.asset_db, args.out, args.glb)
     return 0
 
 

@@ -189,7 +189,7 @@ def test_rooms_are_plausible_rectangles_that_do_not_overlap(houses):
 def test_walls_and_doors_have_real_sizes(houses):
     for scene in houses:
         assert all(2.5 - 1e-6 <= w.height <= 2.8 + 1e-6 for w in scene.walls)
-        assert {round(w.thickness, 3) for w in scene.walls} <= {0.1, 0.15}
+        assert {round(w.thickness, 3) for w in scene.walls} <= {0.1, 0.2}
         for d in scene.doors:
             assert 0.8 - 1e-6 <= math.dist(d.a, d.b) <= 1.0 + 1e-6, d
             assert 2.0 - 1e-6 <= d.height <= 2.1 + 1e-6, d
@@ -385,17 +385,21 @@ def test_chairs_surround_the_dining_table(houses, default_houses):
 
 
 def test_rooms_have_their_fixtures(houses):
-    needs = {"kitchen": {"fridge", "stove", "sink", "counter"}, "bathroom": {"toilet", "sink"},
+    # a kitchen too small for a counter run gets its fridge, sink and stove free-standing
+    needs = {"kitchen": {"fridge", "stove", "sink"}, "bathroom": {"toilet", "sink"},
              "office": {"desk", "chair", "lamp"}, "living_room": {"sofa", "tv_stand", "tv_monitor"},
              "bedroom": {"bed", "nightstand", "pillow"}, "dining_room": {"table", "chair"}}
-    baths = []
+    baths, counters = [], []
     for scene in houses:
         for room in scene.rooms:
             have = {o.category for o in scene.objects if o.room == room.id}
             assert needs.get(room.room_type, set()) <= have, (scene.name, room.room_type, have)
             if room.room_type == "bathroom":
                 baths.append(bool(have & {"bathtub", "shower"}))
+            if room.room_type == "kitchen":
+                counters.append("counter" in have)
     assert sum(baths) >= 0.9 * len(baths)  # a tight one may end up a toilet room
+    assert sum(counters) >= 0.9 * len(counters)
 
 
 def test_goal_categories_are_common(default_houses):

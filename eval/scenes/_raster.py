@@ -12,6 +12,7 @@ import numpy as np
 __all__ = ["cell_centres", "polygon_mask", "segment_mask", "box_corners"]
 
 _EPS = 1e-9
+_NUDGE = 1e-5
 
 
 def cell_centres(shape, cell_size, origin) -> tuple[np.ndarray, np.ndarray]:
@@ -47,7 +48,9 @@ def _window(lo, hi, shape, cell_size, origin):
         return None
     xs = x0 + (np.arange(j0, j1) + 0.5) * cell_size
     ys = y0 + (np.arange(i0, i1) + 0.5) * cell_size
-    X, Y = np.meshgrid(xs, ys)
+    # Sample 10 um off the centre: geometry lying exactly on cell centres (lattice-aligned houses)
+    # then rasterises the same after a float32 round trip (a GLB), whose error is far smaller.
+    X, Y = np.meshgrid(xs + _NUDGE, ys + _NUDGE)
     return slice(i0, i1), slice(j0, j1), X, Y
 
 
@@ -92,7 +95,8 @@ def polygon_mask(poly, shape, cell_size, origin) -> np.ndarray:
 
 
 def _segment_coords(a, b, X, Y):
-    """Along-segment coordinate s (metres from a) and perpendicular distance of points.
+    """Along-segment coordinate s (metres from a) and signed perpendicular offset of points
+    (positive to the right of a -> b).
 
     Returns:
         (s, perp, length): float[...], float[...], float.
@@ -103,7 +107,7 @@ def _segment_coords(a, b, X, Y):
     u = d / max(length, _EPS)
     dx, dy = X - a[0], Y - a[1]
     s = dx * u[0] + dy * u[1]
-    perp = np.abs(dx * u[1] - dy * u[0])
+    perp = dx * u[1] - dy * u[0]
     return s, perp, length
 
 
@@ -127,10 +131,13 @@ def segment_mask(a, b, radius, shape, cell_size, origin, round_caps=True) -> np.
         s, perp, length = _segment_coords(a, b, X, Y)
         if round_caps:
             # distance to the segment: perpendicular inside [0, L], else to the nearest end point
+            # Across the segment the band is half-open, (-radius, radius], so a wall whose faces
+            # fall on cell centres covers exactly its thickness in cells.
             over = np.where(s < 0, -s, np.where(s > length, s - length, 0.0))
-            out[rows, cols] = np.hypot(over, perp) <= radius + _EPS
+            across = (perp > -radius + _EPS) & (perp <= radius + _EPS)
+            out[rows, cols] = np.where(over > 0, np.hypot(over, perp) <= radius + _EPS, across)
         else:
-            out[rows, cols] = (s >= -_EPS) & (s <= length + _EPS) & (perp <= radius + 1e-6)
+            out[rows, cols] = (s >= -_EPS) & (s <= length + _EPS) & (np.abs(perp) <= radius + 1e-6)
     return out
 
 

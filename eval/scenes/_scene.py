@@ -96,31 +96,33 @@ class SceneObject:
 def fit_grid(points: np.ndarray, cell_size: float = 0.05, margin: float = 0.5,
              multiple: int = 16) -> GridSpec:
     """The smallest grid (rounded up to ``multiple`` cells) covering ``points`` float[N, 2] with
-    ``margin`` metres around them."""
+    ``margin`` metres around them. Its origin is a multiple of ``cell_size``, so geometry laid out
+    on that lattice (the procedural houses' walls) falls on cell boundaries."""
     lo = np.min(points, 0) - margin
     hi = np.max(points, 0) + margin
     cells = np.ceil((hi - lo) / cell_size / multiple).astype(int) * multiple
     centre = 0.5 * (lo + hi)
-    origin = centre - 0.5 * cells * cell_size
+    origin = np.floor((centre - 0.5 * cells * cell_size) / cell_size + 0.5) * cell_size
     return GridSpec((int(cells[1]), int(cells[0])), cell_size, (float(origin[0]), float(origin[1])))
 
 
 def centred_grid(points: np.ndarray, shape, cell_size: float, name: str,
                  margin: float = 0.1) -> GridSpec:
-    """A grid of ``shape`` (H, W) with the bounding box of ``points`` float[N, 2] at its centre.
+    """A grid of ``shape`` (H, W) with the bounding box of ``points`` float[N, 2] at its centre
+    (to the nearest cell: the origin is a multiple of ``cell_size``, as ``fit_grid``'s).
 
     Raises:
       ValueError: the box plus ``margin`` metres (half a wall on each side) does not fit; the
         message names the scene ``name`` and both sizes.
     """
     lo, hi = np.min(points, 0), np.max(points, 0)
-    need = hi - lo + margin
+    need = hi - lo + margin + cell_size  # the origin snaps to the cell lattice, as in fit_grid
     have = np.array([shape[1], shape[0]]) * cell_size
     if np.any(need > have + 1e-9):
         raise ValueError(f"house {name!r} does not fit: it needs {need[0]:.2f} x {need[1]:.2f} m "
                          f"(x by y, walls included) but the grid {tuple(shape)} at {cell_size} m "
                          f"covers {have[0]:.2f} x {have[1]:.2f} m")
-    origin = 0.5 * (lo + hi) - 0.5 * have
+    origin = np.floor((0.5 * (lo + hi) - 0.5 * have) / cell_size + 0.5) * cell_size
     return GridSpec(tuple(shape), cell_size, (float(origin[0]), float(origin[1])))
 
 

@@ -70,7 +70,7 @@ _OPENS_ONTO = {
 }
 _PUBLIC = ("living_room", "hallway", "dining_room", "kitchen")
 
-EXTERIOR_WALL, INTERIOR_WALL = 0.15, 0.10
+EXTERIOR_WALL, INTERIOR_WALL = 0.20, 0.10  # even numbers of 5 cm cells: exact in the raster
 INSET = 0.5 * EXTERIOR_WALL + 0.02  # furniture keeps this far from every wall's centre line
 PASSAGE = 0.6  # the narrowest gap meant to be walked through
 TIGHT = 0.25  # gaps up to this are closed on purpose: no sliver of navigable floor (agent 0.36 m)

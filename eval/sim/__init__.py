@@ -1,6 +1,10 @@
 """The simulator and first-person renderer, batched in JAX over episodes in stacked scenes."""
 
+from .render import CameraConfig, Observation, camera_pose, render, render_batch
 from .scene_arrays import SceneArrays, stack_scenes
 from .simulator import SimConfig, SimState, is_navigable, reset, step
 
-__all__ = ["SceneArrays", "SimConfig", "SimState", "is_navigable", "reset", "stack_scenes", "step"]
+__all__ = [
+    "CameraConfig", "Observation", "SceneArrays", "SimConfig", "SimState", "camera_pose",
+    "is_navigable", "render", "render_batch", "reset", "stack_scenes", "step",
+]  # fmt: skip
