@@ -8,6 +8,7 @@ with random actions (STOP excluded, so no episode ends early).
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import time
@@ -53,7 +54,7 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
     camera, config = CameraConfig(), SimConfig()
     rng = np.random.default_rng(0)
     render_fn = jax.jit(render_batch, static_argnames="camera")
-    step_fn = jax.jit(jax.vmap(step, in_axes=(None, 0, 0, None)), static_argnames="config")
+    step_fn = jax.jit(jax.vmap(functools.partial(step, config=config), in_axes=(None, 0, 0)))
     rows = []
     for B in batch_sizes:
         index, poses = _random_poses(scenes, rng, B)
@@ -67,10 +68,10 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
         state = jax.vmap(reset)(index, poses[:, :2], poses[:, 2])
         actions = jnp.asarray(rng.integers(1, 4, B), jnp.int32)
         t = time.perf_counter()
-        jax.block_until_ready(step_fn(arrays, state, actions, config=config))
+        jax.block_until_ready(step_fn(arrays, state, actions))
         step_compile = time.perf_counter() - t
         step_s = _median_time(
-            lambda: jax.block_until_ready(step_fn(arrays, state, actions, config=config)), repeats)
+            lambda: jax.block_until_ready(step_fn(arrays, state, actions)), repeats)
         rows.append({"batch": B, "render_s": render_s, "frames_per_s": B / render_s,
                      "render_compile_s": render_compile, "step_s": step_s,
                      "steps_per_s": B / step_s, "step_compile_s": step_compile})

@@ -157,8 +157,9 @@ def test_back_projected_depth_lands_on_the_surfaces(houses, arrays):
                 floor = hit & (category == FLOOR)
                 assert np.abs(points[floor][:, 2]).max(initial=0) < 1e-4
 
-                rays = points - T[:3, 3]
-                inner = points + 1e-3 * rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+                rays = points - T[:3, 3]  # zero where nothing was hit
+                length = np.maximum(np.linalg.norm(rays, axis=-1, keepdims=True), 1e-9)
+                inner = points + 1e-3 * rays / length
                 grid = scene.grid
                 ij = np.floor((inner[..., 1::-1] - grid.origin[::-1]) / grid.cell_size).astype(int)
                 i, j = ij[..., 0].clip(0, grid.shape[0] - 1), ij[..., 1].clip(0, grid.shape[1] - 1)
