@@ -1,5 +1,5 @@
 # make setup: create .venv (if missing) and install the project with its test extras; quick when
-# nothing changed. make test: run the test suite. make bench: the kernel benchmark.
+# nothing changed. make test: run the test suite. make bench: the kernel and simulator benchmarks.
 VENV  := .venv
 PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.setup-stamp
@@ -21,6 +21,7 @@ test: setup
 
 bench: setup
 	$(VENV)/bin/mvpnav bench kernels
+	$(VENV)/bin/mvpnav bench sim
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -1,4 +1,4 @@
-"""The README's embedding example runs as written (its asserts check the results)."""
+"""The README's examples run as written, and do what the text says."""
 import re
 from pathlib import Path
 
@@ -15,3 +15,15 @@ def test_readme_embedding_example():
     # The three sweep members differ: sigma_theta reaches the directional layer.
     totals = namespace["totals"]
     assert float(abs(totals[0] - totals[2]).max()) > 1e-3
+
+
+def test_readme_world_example():
+    section = README.read_text().split("## The world", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    namespace: dict = {}
+    exec(compile(code, str(README), "exec"), namespace)
+    frames, state, m = namespace["frames"], namespace["state"], namespace["m"]
+    assert frames.depth.shape == (4, 120, 160) and float(frames.depth.max()) > 0
+    assert [int(a) for a in state.num_steps] == [1, 1, 1, 1]
+    assert bool(state.called_stop[3]) and not bool(state.called_stop[0])
+    assert float(m.success.sum()) == 0.0  # nobody stopped at a goal after one step
