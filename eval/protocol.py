@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from eval.sim import SimConfig
+from eval.sim import CameraConfig, SimConfig
 
 __all__ = ["Protocol", "PRESETS", "protocol"]
 
@@ -37,6 +37,10 @@ class Protocol:
     def sim_config(self) -> SimConfig:
         """The simulator's action geometry and step limit under this protocol."""
         return SimConfig(self.forward_step, self.turn_angle_deg, self.max_steps)
+
+    def camera(self) -> CameraConfig:
+        """The default camera, at this protocol's height."""
+        return CameraConfig(camera_height=self.camera_height)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -147,6 +147,7 @@ def test_protocol_presets():
     assert (release.success_distance, release.turn_angle_deg) == (1.0, 10.0)
     assert release.sim_config().turn_angle_deg == 10.0
     assert protocol(max_steps=300).sim_config().max_steps == 300
+    assert protocol(camera_height=1.2).camera().camera_height == 1.2
     assert set(PRESETS) == {"habitat", "mvpnav_release"}
     with pytest.raises(KeyError, match="presets"):
         protocol("objectnav")
