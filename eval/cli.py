@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
@@ -35,12 +36,15 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("--reference-samples", type=int, default=8,
                    help="episodes of each batch the sequential reference loop is timed on")
     k.add_argument("--out", type=Path, default=Path("bench-results/kernels.json"))
-    sim = bench_sub.add_parser("sim", help="rendered frames and simulator steps per second")
-    _scene_source_args(sim)
-    sim.add_argument("--num-scenes", type=int, default=4, help="houses (procedural)")
-    sim.add_argument("--batch-sizes", default="1,16,64", help="comma-separated batch sizes")
-    sim.add_argument("--repeats", type=int, default=5, help="repeats; medians are reported")
-    sim.add_argument("--out", type=Path, default=Path("bench-results/sim.json"))
+    for target, about, sizes, repeats in (
+            ("sim", "rendered frames and simulator steps per second", "1,16,64", 5),
+            ("perception", "one perception stage per episode; GSSL precision and recall", "1,8,16", 3)):
+        b = bench_sub.add_parser(target, help=about)
+        _scene_source_args(b)
+        b.add_argument("--num-scenes", type=int, default=4, help="houses (procedural)")
+        b.add_argument("--batch-sizes", default=sizes, help="comma-separated batch sizes")
+        b.add_argument("--repeats", type=int, default=repeats, help="repeats; medians are reported")
+        b.add_argument("--out", type=Path, default=Path(f"bench-results/{target}.json"))
 
     scenes = sub.add_parser("scenes", help="look at, generate and convert houses")
     scenes_sub = scenes.add_subparsers(dest="action", required=True)
@@ -84,11 +88,10 @@ def _run(args: argparse.Namespace) -> int:
         sizes = tuple(int(b) for b in args.batch_sizes.split(","))
         bench_kernels.run(args.procthor, args.out, args.maps, args.repeats, sizes,
                           args.replan_interval, args.reference_samples)
-    elif args.command == "bench" and args.target == "sim":
-        from . import bench_sim
-
+    elif args.command == "bench":
+        run = importlib.import_module(f".bench_{args.target}", __package__).run
         sizes = tuple(int(b) for b in args.batch_sizes.split(","))
-        bench_sim.run(args.scenes, args.asset_db, args.num_scenes, sizes, args.repeats, args.out)
+        run(args.scenes, args.asset_db, args.num_scenes, sizes, args.repeats, args.out)
     elif args.command == "scenes":
         from . import scene_commands as sc
 
