@@ -135,6 +135,12 @@ def fit_plane(points: torch.Tensor, mask: torch.Tensor, up: torch.Tensor, *,
     Returns:
       (n f[B, 3], unit, on ``up``'s side; offset f[B]); NaN where ``mask`` is empty.
     """
+    # only the masked points count: moved to the front (in order), the rest cut off
+    kept = int(mask.sum(-1).max()) if mask.numel() else 0
+    if kept < mask.shape[-1]:
+        order = torch.argsort((~mask).to(torch.int8), dim=-1, stable=True)[:, :max(kept, 1)]
+        points = points.gather(1, order[..., None].expand(-1, -1, points.shape[-1]))
+        mask = mask.gather(1, order)
     n = up / up.norm(dim=-1, keepdim=True)
     offset = _masked_median(torch.einsum("bpi,bi->bp", points, n), mask)
     centre = (_normalised(mask, points)[..., None] * points).sum(1, keepdim=True)
@@ -200,14 +206,19 @@ def _floor_points(pred: GeometryPrediction, valid_frames, floor_mask, up_m, stri
     ok = ok & valid_frames[:, :, None, None]
     B = pts.shape[0]
     pts, ok = pts.reshape(B, -1, 3), ok.reshape(B, -1)
-    height = torch.einsum("bpi,bi->bp", pts, up_m)
-    cut = torch.nanquantile(_nan_outside(height, ok), lowest, dim=-1)
-    low = ok & (height <= cut[:, None])
+
+    def lowest_points():
+        height = torch.einsum("bpi,bi->bp", pts, up_m)
+        cut = torch.nanquantile(_nan_outside(height, ok), lowest, dim=-1)
+        return ok & (height <= cut[:, None])
+
     if floor_mask is None:
-        return pts, ok, low
+        return pts, ok, lowest_points()
     masked = ok & floor_mask[..., ::stride, ::stride].reshape(B, -1)
     enough = masked.sum(-1, keepdim=True) >= min_floor_points
-    return pts, torch.where(enough, masked, ok), torch.where(enough, masked, low)
+    if bool(enough.all()):  # the lowest points are not needed (their quantile is a sort)
+        return pts, masked, masked
+    return pts, torch.where(enough, masked, ok), torch.where(enough, masked, lowest_points())
 
 
 def _camera_height_fit(pred: GeometryPrediction, frames: StageFrames, floor_mask, stride: int,
@@ -282,15 +293,25 @@ def align_stage(pred: GeometryPrediction, frames: StageFrames, *, min_baseline: 
     s_u, R_u, t_u = _umeyama_trajectory(
         pred.cam_to_model[..., :3, 3], pred.cam_to_model[..., :3, :3],
         c_w, frames.cam_to_world[..., :3, :3].to(c_w.dtype), valid, axis_length)
+    method = tuple("umeyama" if b else "camera_height" for b in walked.tolist())
+    fallback = [b for b, m in enumerate(method) if m == "camera_height"]
+    if not fallback:  # the floor fit is most of the cost: only the episodes that need it run it
+        return Alignment(scale=s_u, R=R_u, t=t_u, method=method, baseline=baseline)
+    if len(fallback) < len(method):
+        index = torch.tensor(fallback, device=valid.device)
+        pred = GeometryPrediction(pred.depth[index], pred.K[index], pred.cam_to_model[index])
+        height = frames.camera_height
+        frames = dataclasses.replace(  # the images are not read
+            frames, cam_to_world=frames.cam_to_world[index], valid=frames.valid[index],
+            camera_height=height[index] if height.ndim else height)
+        floor_mask = None if floor_mask is None else floor_mask[index]
+    else:
+        index = slice(None)
     s_h, R_h, t_h = _camera_height_fit(pred, frames, floor_mask, stride, lowest, min_floor_points,
                                        floor_band)
-    return Alignment(
-        scale=torch.where(walked, s_u, s_h),
-        R=torch.where(walked[:, None, None], R_u, R_h),
-        t=torch.where(walked[:, None], t_u, t_h),
-        method=tuple("umeyama" if b else "camera_height" for b in walked.tolist()),
-        baseline=baseline,
-    )
+    scale, R, t = s_u.clone(), R_u.clone(), t_u.clone()
+    scale[index], R[index], t[index] = s_h.to(scale.dtype), R_h.to(R.dtype), t_h.to(t.dtype)
+    return Alignment(scale=scale, R=R, t=t, method=method, baseline=baseline)
 
 
 def to_world(pred: GeometryPrediction, alignment: Alignment) -> tuple[torch.Tensor, torch.Tensor]:

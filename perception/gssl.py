@@ -37,14 +37,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
+import numpy as np
 import torch
 
 from eval.scenes.vocabulary import CATEGORIES
 
 from .instances import DetectionBoxes
-from .obb import canonical_yaw, pack_boxes, pairwise_iou_3d
+from .obb import _footprint_parts, _footprint_parts_np, _iou_of_parts_np, canonical_yaw, pack_boxes
 
 __all__ = ["MAIN", "SUB", "NODE", "CLS_TYPES", "MIN_FRAMES", "GSSL", "empty", "goal_kinds",
            "greedy_match", "update", "confirmed", "mark_explored", "set_scores", "suppress",
@@ -129,6 +130,11 @@ def goal_kinds(main: Sequence[Sequence[int]], sub: Sequence[Sequence[int]],
 def greedy_match(iou: torch.Tensor, threshold: float) -> torch.Tensor:
     """One-to-one matching, highest IoU first, of pairs with IoU above ``threshold``.
 
+    Computed by rounds: every pair that is the best of both its row and its column (ties going to
+    the lower index, as a first-maximum scan over the flattened matrix takes them) is one the
+    highest-first scan would take, so each round takes all of them at once, and the rounds end
+    where that scan ends. A frame's detections mostly overlap one entity each: one or two rounds.
+
     Args:
       iou: f32[B, D, N], 0 (or below the threshold) for pairs that may not match.
 
@@ -136,108 +142,79 @@ def greedy_match(iou: torch.Tensor, threshold: float) -> torch.Tensor:
       i64[B, D], each row's matched column, -1 for none.
     """
     b, d, n = iou.shape
+    match = torch.full((b, d), -1, dtype=torch.long, device=iou.device)
+    if d == 0 or n == 0:
+        return match
     free = torch.where(iou > threshold, iou, -1.0)
-    match = torch.full((b, d), -1, dtype=torch.long)
-    rows = torch.arange(b)
-    for _ in range(min(d, n)):
-        best, flat = free.reshape(b, -1).max(1)
-        hit = best > threshold
-        if not hit.any():
-            break
-        r, i, j = rows[hit], flat[hit] // n, flat[hit] % n
-        match[r, i] = j
-        free[r, i, :] = -1.0
-        free[r, :, j] = -1.0
-    return match
-
-
-class _Frame(NamedTuple):
-    """One frame's detections, each field [B, D + 1, ...]."""
-
-    center: torch.Tensor  # f32[B, D + 1, 3]
-    size: torch.Tensor  # f32[B, D + 1, 3]
-    yaw: torch.Tensor  # f32[B, D + 1]
-    category: torch.Tensor  # i64[B, D + 1]
-    group: torch.Tensor  # i64[B, D + 1]
-    kind: torch.Tensor  # i64[B, D + 1]
-    weight: torch.Tensor  # f32[B, D + 1], fusion weight: score times valid pixels
-    valid: torch.Tensor  # bool[B, D + 1]
-
-
-def _frame(boxes: DetectionBoxes, t: int, kinds: torch.Tensor, frame_valid: torch.Tensor
-           ) -> _Frame:
-    """Frame ``t``'s detections with their kinds (``kinds`` i64[B, C]) and fusion weights."""
-    category = boxes.category[:, t]
-    return _Frame(
-        center=boxes.center[:, t], size=boxes.size[:, t], yaw=boxes.yaw[:, t], category=category,
-        group=boxes.group[:, t], kind=kinds.gather(1, category),
-        weight=(boxes.score[:, t] * boxes.pixels[:, t]).clamp(min=1e-6),
-        valid=boxes.valid[:, t] & frame_valid[:, t, None],
-    )
+    rows = torch.arange(d, device=iou.device)
+    cols = torch.arange(n, device=iou.device)
+    while True:
+        best, col = free.max(2)  # each row's best column
+        row = free.max(1).indices  # each column's best row (faster than argmax over dim 1)
+        mutual = (best > threshold) & (row.gather(1, col) == rows)
+        if not mutual.any():
+            return match
+        match = torch.where(mutual, col, match)
+        taken = (col.gather(1, row) == cols) & mutual.gather(1, row)  # the columns matched
+        free = free.masked_fill(mutual[:, :, None] | taken[:, None, :], -1.0)
 
 
 def _align(yaw: torch.Tensor, size: torch.Tensor, reference: torch.Tensor
            ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Boxes turned by quarter turns to within pi/4 of ``reference`` f32[K]: (yaw f32[K] in
-    ``[reference - pi/4, reference + pi/4)``, size f32[K, 3], sides swapped to match)."""
+    """Boxes turned by quarter turns to within pi/4 of ``reference`` f32[...]: (yaw f32[...] in
+    ``[reference - pi/4, reference + pi/4)``, size f32[..., 3], sides swapped to match)."""
     offset, size = canonical_yaw(yaw - reference, size)
     return reference + offset, size
 
 
-def _fuse(g: GSSL, det: _Frame, match: torch.Tensor, frame: torch.Tensor) -> GSSL:
-    """Fold each matched detection into its entity (``match`` i64[B, D], ``frame`` i64[B])."""
-    bi, di = torch.nonzero(match >= 0, as_tuple=True)
-    if bi.numel() == 0:
-        return g
-    ni = match[bi, di]
-    weight = det.weight[bi, di]
-    total = g.weight[bi, ni] + weight
-    share = (weight / total)[:, None]
-    yaw_d, size_d = _align(det.yaw[bi, di], det.size[bi, di], g.yaw[bi, ni])
-    yaw = g.yaw[bi, ni] + share[:, 0] * (yaw_d - g.yaw[bi, ni])
-    size = g.size[bi, ni] + share * (size_d - g.size[bi, ni])
-    yaw, size = canonical_yaw(yaw, size)
-    new_frame = frame[bi] > g.last_frame[bi, ni]
-    fields = {name: getattr(g, name).clone() for name in
-              ("center", "size", "yaw", "votes", "frames_seen", "last_frame", "weight")}
-    fields["center"][bi, ni] += share * (det.center[bi, di] - g.center[bi, ni])
-    fields["size"][bi, ni] = size
-    fields["yaw"][bi, ni] = yaw
-    fields["votes"][bi, ni, det.category[bi, di]] += 1
-    fields["frames_seen"][bi, ni] += new_frame.int()
-    fields["last_frame"][bi, ni] = torch.maximum(g.last_frame[bi, ni], frame[bi])
-    fields["weight"][bi, ni] = total
-    return dataclasses.replace(g, **fields)
+# ---- the frame loop, in numpy: a frame's work is a few hundred operations on arrays of a few
+# hundred elements, where a numpy call costs about a microsecond and a torch call several. The
+# helpers are twins of ``perception.obb.canonical_yaw`` and of ``greedy_match``.
 
 
-def _add(g: GSSL, det: _Frame, new: torch.Tensor, frame: torch.Tensor) -> GSSL:
-    """New entities in the next free slots for the ``new`` bool[B, D] detections; those past the
-    capacity are counted in ``dropped``."""
-    capacity = g.valid.shape[1]
-    slot = g.count[:, None] + new.long().cumsum(1) - 1
-    fits = new & (slot < capacity)
-    bi, di = torch.nonzero(fits, as_tuple=True)
-    si = slot[bi, di]
-    fields = {f.name: getattr(g, f.name).clone() for f in dataclasses.fields(g)}
-    fields["center"][bi, si] = det.center[bi, di]
-    fields["size"][bi, si] = det.size[bi, di]
-    fields["yaw"][bi, si] = det.yaw[bi, di]
-    fields["votes"][bi, si, det.category[bi, di]] = 1
-    fields["frames_seen"][bi, si] = 1
-    fields["last_frame"][bi, si] = frame[bi]
-    fields["weight"][bi, si] = det.weight[bi, di]
-    fields["kind"][bi, si] = det.kind[bi, di]
-    fields["group"][bi, si] = det.group[bi, di]
-    fields["valid"][bi, si] = True
-    fields["count"] = g.count + fits.sum(1)
-    fields["dropped"] = g.dropped + (new & ~fits).sum(1)
-    return GSSL(**fields)
+def _canonical_yaw_np(yaw: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    turns = np.floor((yaw + math.pi / 4) / (math.pi / 2))
+    odd = (np.remainder(turns, 2) == 1)[..., None]
+    return yaw - turns * (math.pi / 2), np.where(odd, size[..., [1, 0, 2]], size)
+
+
+def _greedy_match_pairs(bi: np.ndarray, di: np.ndarray, ni: np.ndarray, iou: np.ndarray,
+                        threshold: float, shape: tuple[int, int, int]) -> np.ndarray:
+    """``greedy_match`` of a sparse IoU matrix (the listed pairs; every other pair 0): i64[B, D].
+
+    A frame holds a few dozen candidate pairs, so the highest-first scan runs over them in Python:
+    ordered by IoU, then (ties) by their place in the flattened matrix, as ``greedy_match``'s
+    first-maximum scan takes them; episodes do not interact. A threshold below 0 would let the
+    unlisted pairs match: that case takes the dense ``greedy_match``."""
+    b, d, n = shape
+    if threshold < 0:
+        dense = np.zeros(shape, dtype=iou.dtype)
+        dense[bi, di, ni] = iou
+        return greedy_match(torch.from_numpy(dense), threshold).numpy()
+    match = np.full((b, d), -1, dtype=np.int64)
+    keep = iou > threshold
+    bi, di, ni, iou = bi[keep], di[keep], ni[keep], iou[keep]
+    rows, cols = set(), set()
+    for k in np.lexsort((di * n + ni, -iou)).tolist():
+        row, col = (bi[k], di[k]), (bi[k], ni[k])
+        if row not in rows and col not in cols:
+            rows.add(row)
+            cols.add(col)
+            match[row] = ni[k]
+    return match
 
 
 def update(gssl: GSSL, boxes: DetectionBoxes, frame_ids: torch.Tensor, kinds: torch.Tensor, *,
            frame_valid: torch.Tensor | None = None, iou_threshold: float = 0.15,
            min_side: float = 0.2) -> GSSL:
     """Associate a stage's detections with the entities, frame by frame, and fuse or add them.
+
+    Frames run in order (an entity added or moved by one frame is what the next is matched
+    against); within a frame every step is over all episodes and slots at once. What is per
+    detection (kinds, fusion weights, the boxes the IoU reads) is computed for the whole stage
+    first, frames without a valid detection are skipped, and the IoU is computed exactly only for
+    the pairs that may match (same group and kind, both valid) and whose boxes are near (as
+    ``perception.obb.pairwise_iou_3d``). The frame loop runs in numpy, on the CPU.
 
     Args:
       gssl: the list so far (B episodes).
@@ -251,19 +228,107 @@ def update(gssl: GSSL, boxes: DetectionBoxes, frame_ids: torch.Tensor, kinds: to
     Returns:
       The updated list.
     """
+    device = gssl.center.device
+    B, T, slots = boxes.valid.shape
+    N = gssl.valid.shape[1]
     if frame_valid is None:
         frame_valid = torch.ones(frame_ids.shape, dtype=torch.bool)
-    for t in range(frame_ids.shape[1]):
-        det = _frame(boxes, t, kinds, frame_valid)
-        iou = pairwise_iou_3d(pack_boxes(det.center, det.size.clamp(min=min_side), det.yaw),
-                              pack_boxes(gssl.center, gssl.size.clamp(min=min_side), gssl.yaw))
-        allowed = (det.valid[:, :, None] & gssl.valid[:, None, :]
-                   & (det.kind[:, :, None] == gssl.kind[:, None, :])
-                   & (det.group[:, :, None] == gssl.group[:, None, :]))
-        match = greedy_match(torch.where(allowed, iou, 0.0), iou_threshold)
-        gssl = _fuse(gssl, det, match, frame_ids[:, t])
-        gssl = _add(gssl, det, det.valid & (match < 0), frame_ids[:, t])
-    return gssl
+    # the stage's detections, every frame at once
+    det_valid = boxes.valid & frame_valid.to(boxes.valid.device)[:, :, None]
+    det_kind = kinds.gather(1, boxes.category.reshape(B, -1)).reshape(B, T, slots)
+    det_code = torch.where(det_valid, det_kind * 4 + boxes.group, -1)  # association key
+    det_weight = (boxes.score * boxes.pixels).clamp(min=1e-6)
+    # the fields an entity slot takes from its detection: centre, size, yaw, weight; and
+    # category, kind, group
+    det_float = torch.cat([boxes.center, boxes.size, boxes.yaw[..., None], det_weight[..., None]],
+                          dim=-1)
+    det_int = torch.stack([boxes.category, det_kind, boxes.group], dim=-1)
+    det_box = pack_boxes(boxes.center, boxes.size.clamp(min=min_side), boxes.yaw)
+    det_parts = _footprint_parts(det_box)  # [B, T, D + 1, 30], the IoU's terms per box
+    det_reach = 0.5 * det_box[..., 3:5].norm(dim=-1)
+    numpy = lambda x: x.detach().cpu().numpy()  # noqa: E731
+    det_valid, det_code, det_float, det_int, det_box, det_parts, det_reach, frame_ids = map(
+        numpy, (det_valid, det_code, det_float, det_int, det_box, det_parts, det_reach,
+                frame_ids))
+    active = det_valid.any(2).any(0)
+    dtype = det_float.dtype
+
+    state = numpy(torch.cat([gssl.center, gssl.size, gssl.yaw[..., None], gssl.weight[..., None]],
+                            -1))
+    votes, frames_seen, last_frame = (numpy(x).copy() for x in (gssl.votes, gssl.frames_seen,
+                                                                 gssl.last_frame))
+    kind, group, valid = numpy(gssl.kind), numpy(gssl.group), numpy(gssl.valid)
+    count, dropped = numpy(gssl.count), numpy(gssl.dropped)
+    code = np.where(valid, kind * 4 + group, -2)
+    spare = np.full((B, 1), N)  # the slot that takes what is not kept
+    columns = np.broadcast_to(np.arange(slots), (B, slots))
+    rows, slot_index = np.arange(B)[:, None], np.arange(N)[None, :]
+    for t in np.flatnonzero(active):
+        dv = det_valid[:, t]
+        frame = frame_ids[:, t, None]
+        match = np.full((B, slots), -1, dtype=np.int64)
+        if count.max() > 0:
+            # the pairs that may match (same key), then those whose boxes are near: their
+            # circumcircles and height ranges meet (``perception.obb.pairwise_iou_3d``'s test)
+            bi, di, ni = np.nonzero(det_code[:, t, :, None] == code[:, None, :])
+            if len(bi):
+                size = np.maximum(state[bi, ni, 3:6], min_side)
+                box = det_box[bi, t, di]
+                gap = box[:, :3] - state[bi, ni, :3]
+                near = ((np.sqrt((gap[:, :2] ** 2).sum(-1))
+                         < det_reach[bi, t, di] + 0.5 * np.sqrt((size[:, :2] ** 2).sum(-1)))
+                        & (np.abs(gap[:, 2]) < 0.5 * box[:, 5] + 0.5 * size[:, 2]))
+                bi, di, ni, size = bi[near], di[near], ni[near], size[near]
+            if len(bi):
+                entity = np.concatenate([state[bi, ni, :3], size, state[bi, ni, 6:7]], -1)
+                iou = _iou_of_parts_np(det_parts[bi, t, di], _footprint_parts_np(entity), dtype)
+                match = _greedy_match_pairs(bi, di, ni, iou, iou_threshold, (B, slots, N))
+        # new entities in the next free slots; those past the capacity are dropped
+        new = dv & (match < 0)
+        slot = count[:, None] + np.cumsum(new, 1) - 1
+        fits = new & (slot < N)
+        # each entity slot's detection (matched or new), -1 for none
+        target = np.where(match >= 0, match, np.where(fits, slot, spare))
+        source = np.full((B, N + 1), -1, dtype=np.int64)
+        source[rows, target] = columns  # only the spare column is written twice
+        source = source[:, :N]
+        has = source >= 0
+        fused = has & valid
+        added = has & ~valid
+        pick = np.maximum(source, 0)
+        d_float = det_float[rows, t, pick]  # [B, N, 8]
+        d_int = det_int[rows, t, pick]  # [B, N, 3]
+        # fusion: the weighted mean, yaw after turning the detection onto the entity's
+        total = state[..., 7] + d_float[..., 7]
+        share = d_float[..., 7] / total
+        offset, size_d = _canonical_yaw_np(d_float[..., 6] - state[..., 6], d_float[..., 3:6])
+        yaw_d = state[..., 6] + offset
+        yaw = state[..., 6] + share * (yaw_d - state[..., 6])
+        size = state[..., 3:6] + share[..., None] * (size_d - state[..., 3:6])
+        yaw, size = _canonical_yaw_np(yaw, size)
+        center = state[..., :3] + share[..., None] * (d_float[..., :3] - state[..., :3])
+        merged = np.concatenate([center, size, yaw[..., None], total[..., None]], -1)
+        state = np.where(fused[..., None], merged, np.where(added[..., None], d_float, state))
+        vote = (rows, slot_index, d_int[..., 0])  # each slot's vote for its detection's label
+        votes[vote] = np.where(added, 1, votes[vote] + fused)
+        frames_seen = np.where(added, 1, frames_seen + (fused & (frame > last_frame)))
+        last_frame = np.where(fused, np.maximum(last_frame, frame),
+                              np.where(added, frame, last_frame))
+        kind = np.where(added, d_int[..., 1], kind)
+        group = np.where(added, d_int[..., 2], group)
+        code = np.where(added, kind * 4 + group, code)
+        valid = valid | added
+        count = count + fits.sum(1)
+        dropped = dropped + (new & ~fits).sum(1)
+    tensor = lambda x, like: torch.from_numpy(np.ascontiguousarray(x)).to(  # noqa: E731
+        device=device, dtype=like.dtype)
+    return dataclasses.replace(
+        gssl, center=tensor(state[..., :3], gssl.center), size=tensor(state[..., 3:6], gssl.size),
+        yaw=tensor(state[..., 6], gssl.yaw), weight=tensor(state[..., 7], gssl.weight),
+        votes=tensor(votes, gssl.votes), frames_seen=tensor(frames_seen, gssl.frames_seen),
+        last_frame=tensor(last_frame, gssl.last_frame), kind=tensor(kind, gssl.kind),
+        group=tensor(group, gssl.group), valid=tensor(valid, gssl.valid),
+        count=tensor(count, gssl.count), dropped=tensor(dropped, gssl.dropped))
 
 
 def confirmed(gssl: GSSL, min_frames: int = MIN_FRAMES) -> torch.Tensor:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 __all__ = ["pack_boxes", "canonical_yaw", "masked_quantile", "fit_upright_obb", "box_corners",
@@ -48,18 +49,38 @@ def canonical_yaw(yaw: torch.Tensor, size: torch.Tensor) -> tuple[torch.Tensor, 
 def masked_quantile(values: torch.Tensor, mask: torch.Tensor, q: float) -> torch.Tensor:
     """The nearest-rank ``q`` quantile of the masked entries along the last axis.
 
+    Found by selection rather than sorting: the masked-out entries are set to -inf (as many as
+    put the wanted rank at one position ``K`` shared by every row) or +inf, so one ``kthvalue``
+    (or, for a rank near either end, a ``topk``) picks the same entry a sort would (a sort is the
+    fallback where no shared ``K`` exists).
+
     Args:
       values: f32[..., P].
-      mask: bool[..., P], which entries count.
+      mask: bool[..., P], which entries count; it may broadcast against ``values`` (one mask for
+        several rows of values is read once).
       q: in ``[0, 1]``.
 
     Returns:
       f32[...]; 0 where no entry is masked in.
     """
-    ordered = torch.sort(torch.where(mask, values, torch.inf), dim=-1).values
+    P = values.shape[-1]
     count = mask.sum(-1)
     rank = torch.round(q * (count - 1).clamp(min=0).to(values.dtype)).long()
-    picked = ordered.gather(-1, rank[..., None]).squeeze(-1)
+    shared = round(q * (P - 1))  # K: the rank of the pick among all P entries
+    below = shared - rank  # masked-out entries to put before the masked-in ones
+    if P > 0 and bool(((below >= 0) & (below <= P - count)).all()):
+        low = (~mask).cumsum(-1) <= below[..., None]
+        inf = torch.full((), torch.inf, dtype=values.dtype, device=values.device)
+        filled = torch.where(mask, values, torch.where(low, -inf, inf))
+        if shared < P // 16:  # an extreme rank: a partial sort of the few smallest is cheaper
+            picked = filled.topk(shared + 1, dim=-1, largest=False).values[..., -1]
+        elif P - 1 - shared < P // 16:  # ... or of the few largest
+            picked = filled.topk(P - shared, dim=-1, largest=True).values[..., -1]
+        else:
+            picked = filled.kthvalue(shared + 1, dim=-1).values
+    else:
+        ordered = torch.sort(torch.where(mask, values, torch.inf), dim=-1).values
+        picked = ordered.gather(-1, rank.expand(ordered.shape[:-1])[..., None]).squeeze(-1)
     return torch.where(count > 0, picked, torch.zeros_like(picked))
 
 
@@ -98,8 +119,12 @@ def _min_area_angle(xy: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     phi = torch.arange(_SUPPORT_DIRECTIONS, dtype=xy.dtype) * (2 * math.pi / _SUPPORT_DIRECTIONS)
     directions = torch.stack([torch.cos(phi), torch.sin(phi)], dim=-1)  # [K, 2]
     excluded = torch.where(mask, 0.0, -1e30)[..., None, :]  # added: cheaper than a select
-    reach = torch.einsum("kc,...pc->...kp", directions, xy) + excluded  # [..., K, P]
-    extreme = reach.argmax(-1)  # [..., K]
+    lead, P = xy.shape[:-2], xy.shape[-2]
+    flat = xy.reshape(-1, P, 2)
+    reach = torch.baddbmm(excluded.reshape(-1, 1, P).to(xy.dtype),
+                          directions.expand(flat.shape[0], -1, -1),
+                          flat.transpose(1, 2).contiguous())
+    extreme = reach.max(-1).indices.reshape(*lead, _SUPPORT_DIRECTIONS)  # [..., K]: first maxima
     support = xy.gather(-2, extreme[..., None].expand(*extreme.shape, 2))  # [..., K, 2]
     edge = support.roll(-1, dims=-2) - support
     candidates = torch.atan2(edge[..., 1], edge[..., 0]).remainder(math.pi / 2)  # [..., K]
@@ -143,9 +168,13 @@ def fit_upright_obb(points: torch.Tensor, mask: torch.Tensor, z_quantile: float 
             torch.where(empty, zero, yaw))
 
 
+_CORNER_SIGNS = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]],
+                             dtype=torch.float64)
+
+
 def box_corners(boxes: torch.Tensor) -> torch.Tensor:
     """f32[..., 4, 2]: the footprint corners of ``boxes`` f32[..., 7], counter-clockwise."""
-    signs = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=boxes.dtype)
+    signs = _CORNER_SIGNS.to(device=boxes.device, dtype=boxes.dtype)
     local = signs * (0.5 * boxes[..., None, 3:5])  # [..., 4, 2]
     c, s = torch.cos(boxes[..., 6])[..., None], torch.sin(boxes[..., 6])[..., None]
     x = local[..., 0] * c - local[..., 1] * s + boxes[..., None, 0]
@@ -158,12 +187,61 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _inside(points: torch.Tensor, boxes: torch.Tensor, tol: float) -> torch.Tensor:
-    """bool[..., K]: which of ``points`` f32[..., K, 2] lie in the footprint of ``boxes``
-    f32[..., 7], boundary included (within ``tol`` metres)."""
-    u, v = _rotate_into(points - boxes[..., None, :2], boxes[..., 6])
-    return ((u.abs() <= 0.5 * boxes[..., None, 3] + tol)
-            & (v.abs() <= 0.5 * boxes[..., None, 4] + tol))
+# What the footprint intersection reads of each box, computed once per box (not per pair), packed
+# in one float64 row: the box, its corners, its edges, their squared lengths, its larger side,
+# and the cosine and sine of its yaw.
+_BOX, _CORNERS, _EDGES, _LENGTHS, _SIDE, _COS, _SIN, _PARTS = 0, 7, 15, 23, 27, 28, 29, 30
+
+
+def _footprint_parts(boxes: torch.Tensor) -> torch.Tensor:
+    """f64[..., 30]: the per-box terms of ``footprint_intersection`` for ``boxes`` f[..., 7]."""
+    b = boxes.double()
+    corners = box_corners(b)  # [..., 4, 2]
+    edges = corners.roll(-1, dims=-2) - corners
+    return torch.cat([b, corners.flatten(-2), edges.flatten(-2), edges.square().sum(-1),
+                      b[..., 3:5].abs().amax(-1, keepdim=True), torch.cos(b[..., 6:7]),
+                      torch.sin(b[..., 6:7])], dim=-1)
+
+
+def _intersection_of_parts(ab: torch.Tensor) -> torch.Tensor:
+    """f64[...]: the footprint intersection area of the box pairs ``ab`` f64[2, ..., 30] (index 0
+    the first box of each pair, 1 the second; ``_footprint_parts`` rows): see
+    ``footprint_intersection``. Both boxes' steps run together, on the leading axis."""
+    corners = ab[..., _CORNERS:_EDGES].unflatten(-1, (4, 2))
+    edges = ab[..., _EDGES:_LENGTHS].unflatten(-1, (4, 2))
+    length = ab[..., _LENGTHS:_SIDE]
+    side = ab[..., _SIDE]
+    tol = 1e-9 * (1.0 + side[0] + side[1])[..., None]
+    ca, cb = corners[0], corners[1]
+    p, r = ca[..., :, None, :], edges[0][..., :, None, :]  # edges of a
+    q, s = cb[..., None, :, :], edges[1][..., None, :, :]  # edges of b
+    denom = _cross(r, s)  # [..., 4, 4]
+    parallel = denom.abs() <= 1e-12 * (1.0 + length[0][..., :, None] * length[1][..., None, :])
+    safe = torch.where(parallel, 1.0, denom)
+    tw = _cross(q - p, torch.stack(torch.broadcast_tensors(s, r))) / safe  # [2, ..., 4, 4]
+    crossing = ~parallel & ((tw >= -1e-12) & (tw <= 1 + 1e-12)).all(0)
+    meet = p + tw[0][..., None] * r  # [..., 4, 4, 2]
+    cand = torch.cat([ca, cb, meet.flatten(-3, -2)], dim=-2)  # [..., 24, 2]
+    # a's corners in b and b's in a, boundary included (within ``tol`` metres), each point in the
+    # other box's frame (its centre, cosine and sine read from its parts)
+    other = ab.flip(0)
+    offset = corners - other[..., None, :2]
+    c, s_ = other[..., _COS, None], other[..., _SIN, None]
+    u = offset[..., 0] * c + offset[..., 1] * s_
+    v = offset[..., 1] * c - offset[..., 0] * s_
+    inside = ((u.abs() <= 0.5 * other[..., None, 3] + tol)
+              & (v.abs() <= 0.5 * other[..., None, 4] + tol))  # [2, ..., 4]
+    keep = torch.cat([inside[0], inside[1], crossing.flatten(-2)], dim=-1)
+    count = keep.sum(-1, keepdim=True)
+    mean = (cand * keep[..., None]).sum(-2) / count.clamp(min=1)
+    angle = torch.atan2(cand[..., 1] - mean[..., None, 1], cand[..., 0] - mean[..., None, 0])
+    order = torch.where(keep, angle, torch.inf).argsort(-1)
+    ring = cand.gather(-2, order[..., None].expand_as(cand))
+    # absent candidates sort last; repeating the first vertex there adds only zero-area edges
+    filled = torch.arange(cand.shape[-2], device=cand.device) < count
+    ring = torch.where(filled[..., None], ring, ring[..., :1, :])
+    area = 0.5 * _cross(ring, ring.roll(-1, dims=-2)).sum(-1)
+    return torch.where(count[..., 0] >= 3, area, 0.0)
 
 
 def footprint_intersection(box_a: torch.Tensor, box_b: torch.Tensor) -> torch.Tensor:
@@ -180,29 +258,22 @@ def footprint_intersection(box_a: torch.Tensor, box_b: torch.Tensor) -> torch.Te
     Returns:
       f32[...], square metres.
     """
-    a, b = torch.broadcast_tensors(box_a.double(), box_b.double())
-    tol = 1e-9 * (1.0 + a[..., 3:5].abs().amax(-1) + b[..., 3:5].abs().amax(-1))[..., None]
-    ca, cb = box_corners(a), box_corners(b)  # [..., 4, 2]
-    p, r = ca[..., :, None, :], (ca.roll(-1, dims=-2) - ca)[..., :, None, :]  # edges of a
-    q, s = cb[..., None, :, :], (cb.roll(-1, dims=-2) - cb)[..., None, :, :]  # edges of b
-    denom = _cross(r, s)  # [..., 4, 4]
-    parallel = denom.abs() <= 1e-12 * (1.0 + r.square().sum(-1) * s.square().sum(-1))
-    safe = torch.where(parallel, torch.ones_like(denom), denom)
-    t, w = _cross(q - p, s) / safe, _cross(q - p, r) / safe
-    crossing = ~parallel & (t >= -1e-12) & (t <= 1 + 1e-12) & (w >= -1e-12) & (w <= 1 + 1e-12)
-    meet = p + t[..., None] * r  # [..., 4, 4, 2]
-    cand = torch.cat([ca, cb, meet.flatten(-3, -2)], dim=-2)  # [..., 24, 2]
-    keep = torch.cat([_inside(ca, b, tol), _inside(cb, a, tol), crossing.flatten(-2)], dim=-1)
-    count = keep.sum(-1, keepdim=True)
-    mean = (cand * keep[..., None]).sum(-2) / count.clamp(min=1)
-    angle = torch.atan2(cand[..., 1] - mean[..., None, 1], cand[..., 0] - mean[..., None, 0])
-    order = torch.where(keep, angle, torch.inf).argsort(-1)
-    ring = cand.gather(-2, order[..., None].expand_as(cand))
-    # absent candidates sort last; repeating the first vertex there adds only zero-area edges
-    filled = torch.arange(cand.shape[-2]) < count
-    ring = torch.where(filled[..., None], ring, ring[..., :1, :])
-    area = 0.5 * _cross(ring, ring.roll(-1, dims=-2)).sum(-1)
-    return torch.where(count[..., 0] >= 3, area, torch.zeros_like(area)).to(box_a.dtype)
+    ab = torch.stack(torch.broadcast_tensors(_footprint_parts(box_a), _footprint_parts(box_b)))
+    return _intersection_of_parts(ab).to(box_a.dtype)
+
+
+def _iou_of_parts(ab: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``iou_3d`` of the box pairs ``ab`` f64[2, ..., 30] (``_intersection_of_parts``), the
+    height and volume terms in ``dtype``, the boxes' own."""
+    area = _intersection_of_parts(ab).to(dtype)
+    box = ab[..., :7].to(dtype)  # exact: the parts hold the boxes widened to float64
+    half = 0.5 * box[..., 5]
+    top, bottom = box[..., 2] + half, box[..., 2] - half
+    inter = area * (torch.minimum(top[0], top[1]) - torch.maximum(bottom[0], bottom[1])).clamp(
+        min=0)
+    volume = box[..., 3:6].prod(-1)
+    union = volume[0] + volume[1] - inter
+    return torch.where(union > 0, inter / union.clamp(min=1e-12), 0.0)
 
 
 def iou_3d(box_a: torch.Tensor, box_b: torch.Tensor) -> torch.Tensor:
@@ -215,26 +286,111 @@ def iou_3d(box_a: torch.Tensor, box_b: torch.Tensor) -> torch.Tensor:
     Returns:
       f32[...] in ``[0, 1]``; 0 where both boxes have no volume.
     """
-    area = footprint_intersection(box_a, box_b)
-    top = torch.minimum(box_a[..., 2] + 0.5 * box_a[..., 5], box_b[..., 2] + 0.5 * box_b[..., 5])
-    bottom = torch.maximum(box_a[..., 2] - 0.5 * box_a[..., 5],
-                           box_b[..., 2] - 0.5 * box_b[..., 5])
-    inter = area * (top - bottom).clamp(min=0)
-    union = box_a[..., 3:6].prod(-1) + box_b[..., 3:6].prod(-1) - inter
-    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
+    ab = torch.stack(torch.broadcast_tensors(_footprint_parts(box_a), _footprint_parts(box_b)))
+    return _iou_of_parts(ab, torch.promote_types(box_a.dtype, box_b.dtype))
 
 
-def pairwise_iou_3d(boxes_a: torch.Tensor, boxes_b: torch.Tensor) -> torch.Tensor:
+# ---- numpy twins, for the few pairs per frame of a sequential loop (``perception.gssl``) ----
+#
+# The same steps, in the same order and precision, as ``_footprint_parts``,
+# ``_intersection_of_parts`` and ``_iou_of_parts``: on a handful of boxes a torch call costs
+# several microseconds of dispatch, a numpy call about one, and those loops are made of such
+# calls. Only the transcendental functions and the order of some sums may differ in the last bit
+# between the two libraries.
+
+_CORNER_SIGNS_NP = _CORNER_SIGNS.numpy()
+_RING = np.arange(24)  # the intersection's 24 candidate vertices, and each one's successor
+_RING_NEXT = np.roll(_RING, -1)
+
+
+def _footprint_parts_np(boxes: np.ndarray) -> np.ndarray:
+    """``_footprint_parts`` of ``boxes`` f[K, 7] (numpy): f64[K, 30]."""
+    b = boxes.astype(np.float64)
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    local = _CORNER_SIGNS_NP * (0.5 * b[:, None, 3:5])  # [K, 4, 2]
+    x = local[..., 0] * c[:, None] - local[..., 1] * s[:, None] + b[:, None, 0]
+    y = local[..., 0] * s[:, None] + local[..., 1] * c[:, None] + b[:, None, 1]
+    corners = np.stack([x, y], axis=-1)
+    edges = np.roll(corners, -1, axis=-2) - corners
+    K = len(b)
+    return np.concatenate([b, corners.reshape(K, 8), edges.reshape(K, 8), (edges ** 2).sum(-1),
+                           np.abs(b[:, 3:5]).max(-1, keepdims=True), c[:, None], s[:, None]], -1)
+
+
+def _cross_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _iou_of_parts_np(pa: np.ndarray, pb: np.ndarray, dtype) -> np.ndarray:
+    """``_iou_of_parts`` of the pairs (``pa[k]``, ``pb[k]``), f64[K, 30] each (numpy): f[K] in
+    ``dtype``, the boxes' own."""
+    ab = np.stack([pa, pb])  # [2, K, 30]
+    K = ab.shape[1]
+    corners = ab[..., _CORNERS:_EDGES].reshape(2, K, 4, 2)
+    edges = ab[..., _EDGES:_LENGTHS].reshape(2, K, 4, 2)
+    length = ab[..., _LENGTHS:_SIDE]
+    side = ab[..., _SIDE]
+    tol = 1e-9 * (1.0 + side[0] + side[1])[:, None]
+    ca, cb = corners[0], corners[1]
+    p, r = ca[:, :, None, :], edges[0][:, :, None, :]
+    q, s = cb[:, None, :, :], edges[1][:, None, :, :]
+    denom = _cross_np(r, s)  # [K, 4, 4]
+    parallel = np.abs(denom) <= 1e-12 * (1.0 + length[0][:, :, None] * length[1][:, None, :])
+    safe = np.where(parallel, 1.0, denom)
+    qp = q - p
+    t, w = _cross_np(qp, s) / safe, _cross_np(qp, r) / safe
+    crossing = (~parallel & (t >= -1e-12) & (t <= 1 + 1e-12) & (w >= -1e-12)
+                & (w <= 1 + 1e-12))
+    meet = p + t[..., None] * r  # [K, 4, 4, 2]
+    cand = np.concatenate([ca, cb, meet.reshape(K, 16, 2)], axis=-2)  # [K, 24, 2]
+    other = ab[::-1]
+    offset = corners - other[:, :, None, :2]
+    c, s_ = other[:, :, _COS, None], other[:, :, _SIN, None]
+    u = offset[..., 0] * c + offset[..., 1] * s_
+    v = offset[..., 1] * c - offset[..., 0] * s_
+    inside = ((np.abs(u) <= 0.5 * other[:, :, None, 3] + tol)
+              & (np.abs(v) <= 0.5 * other[:, :, None, 4] + tol))  # [2, K, 4]
+    keep = np.concatenate([inside[0], inside[1], crossing.reshape(K, 16)], axis=-1)
+    count = keep.sum(-1, keepdims=True)
+    mean = (cand * keep[..., None]).sum(-2) / np.maximum(count, 1)
+    angle = np.arctan2(cand[..., 1] - mean[:, None, 1], cand[..., 0] - mean[:, None, 0])
+    order = np.argsort(np.where(keep, angle, np.inf), axis=-1)
+    ring = cand[np.arange(K)[:, None], order]
+    ring = np.where((_RING < count)[..., None], ring, ring[:, :1, :])
+    area = 0.5 * _cross_np(ring, ring[:, _RING_NEXT]).sum(-1)
+    area = np.where(count[:, 0] >= 3, area, 0.0).astype(dtype)
+    box = ab[..., :7].astype(dtype)
+    half = 0.5 * box[..., 5]
+    top, bottom = box[..., 2] + half, box[..., 2] - half
+    inter = area * np.maximum(np.minimum(top[0], top[1]) - np.maximum(bottom[0], bottom[1]), 0)
+    volume = box[..., 3:6].prod(-1)
+    union = volume[0] + volume[1] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0).astype(dtype)
+
+
+def pairwise_iou_3d(boxes_a: torch.Tensor, boxes_b: torch.Tensor, *,
+                    mask: torch.Tensor | None = None) -> torch.Tensor:
     """f32[..., N, M]: IoU of every box of ``boxes_a`` f32[..., N, 7] with every box of
     ``boxes_b`` f32[..., M, 7].
 
     Only pairs whose footprints' circumcircles and height ranges overlap are computed exactly; the
-    others, most pairs in a house, are 0.
+    others, most pairs in a house, are 0. ``mask`` bool[..., N, M], when given, limits the exact
+    computation further to the pairs it holds (the others are 0).
     """
-    a, b = torch.broadcast_tensors(boxes_a[..., :, None, :], boxes_b[..., None, :, :])
+    a, b = boxes_a[..., :, None, :], boxes_b[..., None, :, :]
     reach = 0.5 * (a[..., 3:5].norm(dim=-1) + b[..., 3:5].norm(dim=-1))
     near = (((a[..., :2] - b[..., :2]).norm(dim=-1) < reach)
             & ((a[..., 2] - b[..., 2]).abs() < 0.5 * (a[..., 5] + b[..., 5])))
-    iou = torch.zeros(a.shape[:-1], dtype=a.dtype)
-    iou[near] = iou_3d(a[near], b[near])
+    if mask is not None:
+        near &= mask
+    shape = near.shape[:-2]
+    iou = torch.zeros(near.shape, dtype=boxes_a.dtype, device=near.device)
+    pairs = torch.nonzero(near)
+    if len(pairs):
+        # the per-box terms once per box, then gathered for each pair
+        index = pairs.unbind(-1)
+        parts_a = _footprint_parts(boxes_a).expand(*shape, boxes_a.shape[-2], _PARTS)
+        parts_b = _footprint_parts(boxes_b).expand(*shape, boxes_b.shape[-2], _PARTS)
+        ab = torch.stack([parts_a[index[:-1]], parts_b[index[:-2] + index[-1:]]])
+        iou[index] = _iou_of_parts(ab, boxes_a.dtype)
     return iou

@@ -19,11 +19,18 @@ import torch
 from . import gssl as gssl_lib
 from . import occupancy
 from .alignment import Alignment, align_stage, to_world
-from .backproject import backproject
-from .instances import detection_boxes
+from .instances import detection_boxes_from_depth
 from .types import Detections, GeometryPrediction, StageFrames
 
-__all__ = ["PerceptionState", "init", "stage_update"]
+__all__ = ["OCCUPANCY_STRIDE", "PerceptionState", "init", "stage_update"]
+
+# Pixel subsampling of the map's points. At 5 cm cells a 160 x 120 frame puts many points in each
+# nearby cell, so every other row and column (a quarter of the points, and of the map's cost)
+# keeps the near map; the far floor, which pixel rows meet sparsely even at full resolution,
+# loses cells: on the rendered test houses one scan-and-walk stage explored 20-35 % fewer cells
+# than at stride 1, with the same agreement with the navigable map over them (oracle
+# perception). ``stage_update(..., occupancy_stride=1)`` bins every pixel.
+OCCUPANCY_STRIDE = 2
 
 
 @dataclasses.dataclass
@@ -53,8 +60,14 @@ def init(batch: int, grid_shape: tuple[int, int], origin, cell_size: float,
 
 def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPrediction,
                  detections: Detections, kinds: torch.Tensor, *, min_baseline: float = 0.3,
-                 iou_threshold: float = 0.15) -> tuple[PerceptionState, Alignment]:
+                 iou_threshold: float = 0.15, occupancy_stride: int = OCCUPANCY_STRIDE
+                 ) -> tuple[PerceptionState, Alignment]:
     """Fold one stage of frames into each episode's map and GSSL.
+
+    The map takes every ``occupancy_stride``-th pixel row and column (``OCCUPANCY_STRIDE``),
+    binned straight from the depth (``perception.occupancy.update_from_depth``); the boxes read
+    the full-resolution depth, at the pixels their fits use only
+    (``perception.instances.detection_boxes_from_depth``). Neither forms every pixel's point.
 
     Args:
       state: the episodes' perception so far.
@@ -65,17 +78,18 @@ def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPred
         (``perception.gssl.goal_kinds``).
       min_baseline: metres of odometry baseline below which the scale comes from the camera height.
       iou_threshold: the GSSL's association threshold.
+      occupancy_stride: pixel subsampling of the points binned into the map (1: every pixel).
 
     Returns:
       (the new state, the stage's alignment: scale, rotation, translation and method per episode).
     """
     alignment = align_stage(pred, frames, min_baseline=min_baseline, floor_mask=detections.floor)
     depth, cam_to_world = to_world(pred, alignment)
-    points, valid = backproject(depth, pred.K, cam_to_world)
-    valid = valid & frames.valid[:, :, None, None]
-    eye = cam_to_world[:, :, None, None, :3, 3]
-    occ = occupancy.update(state.occupancy, points, valid, detections.floor, eye=eye)
-    boxes = detection_boxes(points, valid, detections)
+    occ = occupancy.update_from_depth(state.occupancy, depth, pred.K, cam_to_world,
+                                      frame_valid=frames.valid, floor_mask=detections.floor,
+                                      stride=occupancy_stride)
+    boxes = detection_boxes_from_depth(depth, pred.K, cam_to_world, detections,
+                                       frame_valid=frames.valid)
     frame_ids = state.frames_seen[:, None] + torch.arange(frames.valid.shape[1])
     gssl = gssl_lib.update(state.gssl, boxes, frame_ids, kinds, frame_valid=frames.valid,
                            iou_threshold=iou_threshold)

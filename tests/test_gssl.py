@@ -235,6 +235,39 @@ def test_greedy_match_takes_the_best_pair_first():
     assert G.greedy_match(iou, 0.55).tolist() == [[-1, 0, -1]]
 
 
+def _greedy_reference(iou, threshold):
+    """The highest-first scan, one pair at a time (ties: the first in the flattened matrix)."""
+    b, d, n = iou.shape
+    free = torch.where(iou > threshold, iou, -1.0)
+    match = torch.full((b, d), -1, dtype=torch.long)
+    for _ in range(min(d, n)):
+        best, flat = free.reshape(b, -1).max(1)
+        for r in torch.nonzero(best > threshold)[:, 0].tolist():
+            i, j = divmod(int(flat[r]), n)
+            match[r, i] = j
+            free[r, i, :] = -1.0
+            free[r, :, j] = -1.0
+    return match
+
+
+def test_greedy_match_equals_the_highest_first_scan():
+    """By rounds of mutual best pairs, the scan's matching, ties included; the frame loop's
+    scan over the listed pairs of a sparse matrix too."""
+    gen = torch.Generator().manual_seed(7)
+    for trial in range(300):
+        d, n = (int(x) for x in torch.randint(1, 9, (2,), generator=gen))
+        iou = torch.randint(0, 6, (3, d, n), generator=gen).float() / 5  # many ties
+        iou = iou * (torch.rand(3, d, n, generator=gen) < 0.7)
+        if trial % 2:
+            iou = iou + 0.01 * torch.rand(3, d, n, generator=gen)
+        for threshold in (0.1, 0.45):
+            want = _greedy_reference(iou, threshold)
+            assert torch.equal(G.greedy_match(iou, threshold), want), (trial, threshold)
+            pairs = np.nonzero(iou.numpy())
+            got = G._greedy_match_pairs(*pairs, iou.numpy()[pairs], threshold, iou.shape)
+            assert np.array_equal(got, want.numpy()), (trial, threshold)
+
+
 def _rendered_stage():
     """Three rendered views of a room with a cabinet and a chair, back-projected to world points,
     with the renderer's instances as the detections (chair: the target; cabinet: an object)."""

@@ -7,8 +7,16 @@ import torch
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 
-from perception.instances import detection_boxes, gather_instance_points, remove_outliers
+from perception.backproject import backproject
+from perception.instances import (
+    detection_boxes,
+    detection_boxes_from_depth,
+    gather_instance_points,
+    remove_outliers,
+)
 from perception.obb import (
+    _footprint_parts_np,
+    _iou_of_parts_np,
     canonical_yaw,
     fit_upright_obb,
     footprint_intersection,
@@ -82,6 +90,44 @@ def test_pairwise_equals_elementwise():
     want = iou_3d(a[:, :, None], b[:, None, :])
     assert got.shape == (2, 6, 8) and 0 < (want > 0).float().mean() < 0.8
     torch.testing.assert_close(got, want, rtol=0, atol=1e-7)
+
+
+def test_pairwise_mask_limits_the_exact_pairs_and_numpy_twin_agrees():
+    rng = np.random.default_rng(2)
+    a = torch.tensor(_random_boxes(rng, 12, spread=1.0).reshape(2, 6, 7), dtype=torch.float32)
+    b = torch.tensor(_random_boxes(rng, 16, spread=1.0).reshape(2, 8, 7), dtype=torch.float32)
+    mask = torch.tensor(rng.random((2, 6, 8)) < 0.5)
+    full = pairwise_iou_3d(a, b)
+    torch.testing.assert_close(pairwise_iou_3d(a, b, mask=mask), torch.where(mask, full, 0.0),
+                               rtol=0, atol=0)
+    # the numpy twin the GSSL's frame loop runs: the same values (special cases included)
+    pairs = torch.cat([a.reshape(-1, 7)[:8], b.reshape(-1, 7)[:8]])
+    other = torch.cat([b.reshape(-1, 7)[:8], b.reshape(-1, 7)[:8]])  # 8 identical pairs
+    other[0, 6] += math.pi / 2  # a quarter turn: parallel edges
+    want = iou_3d(pairs, other).numpy()
+    got = _iou_of_parts_np(_footprint_parts_np(pairs.numpy()), _footprint_parts_np(other.numpy()),
+                           np.dtype(np.float32))
+    assert got.dtype == np.float32 and (want > 0).sum() >= 8
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+
+
+def test_masked_quantile_by_selection_equals_a_sort():
+    """The selection (``kthvalue``) picks what the sort picks: ties, empty and full rows, and a
+    mask broadcast over several rows of values."""
+    gen = torch.Generator().manual_seed(3)
+    for trial in range(60):
+        rows, P = int(torch.randint(1, 30, (1,), generator=gen)), int(
+            torch.randint(1, 300, (1,), generator=gen))
+        values = (torch.randint(-4, 4, (rows, 3, P), generator=gen).float() if trial % 2
+                  else torch.randn(rows, 3, P, generator=gen))
+        mask = torch.rand(rows, 1, P, generator=gen) < torch.rand(rows, 1, 1, generator=gen)
+        mask[0] = trial % 3 == 0
+        for q in (0.0, 0.01, 0.5, 0.99, 1.0):
+            ordered = torch.sort(torch.where(mask, values, torch.inf), dim=-1).values
+            count = mask.sum(-1).expand(rows, 3)
+            rank = torch.round(q * (count - 1).clamp(min=0).float()).long()
+            want = torch.where(count > 0, ordered.gather(-1, rank[..., None])[..., 0], 0.0)
+            assert torch.equal(masked_quantile(values, mask, q), want), (trial, q)
 
 
 def _surface_points(rng, box, count):
@@ -224,3 +270,64 @@ def test_gather_subsamples_evenly_in_raster_order():
     want = flat[600 + torch.arange(64) * 600 // 64]
     np.testing.assert_array_equal(pts[0, 0, 1].numpy(), want.numpy())
     assert not (pts[0, 0, 0][mask[0, 0, 0]] > 1e3).any()  # no pixel without depth
+
+
+def test_detection_boxes_from_depth_equal_those_of_the_points():
+    """The boxes from the depth (only the chosen pixels back-projected) are those of
+    ``detection_boxes`` on every pixel's point, to the last bit; a missing frame has none."""
+    rng = np.random.default_rng(5)
+    B, T, h, w = 2, 3, 30, 40
+    K = torch.tensor([[30.0, 0.0, 19.5], [0.0, 30.0, 14.5], [0.0, 0.0, 1.0]]).expand(B, T, 3, 3)
+    pose = torch.eye(4).repeat(B, T, 1, 1)
+    pose[..., :3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # looking along +x
+    pose[..., :3, 3] = torch.tensor(rng.normal(0, 0.3, (B, T, 3)), dtype=torch.float32)
+    depth = torch.tensor(rng.uniform(1.0, 4.0, (B, T, h, w)), dtype=torch.float32)
+    depth[0, 0, :2] = math.nan
+    depth[1, 1, 5:9] = 20.0  # out of range
+    segment = torch.tensor(rng.integers(0, 5, (B, T, h, w)))
+    segment[..., :10, :] = torch.where(segment[..., :10, :] > 0, 4, 0)  # one large mask
+    group = torch.tensor([0, TARGET, OBJECT, FLOOR_GROUP, OBJECT]).expand(B, T, 5)
+    det = Detections(segment=segment, category=torch.arange(5).expand(B, T, 5), group=group,
+                     score=torch.full((B, T, 5), 0.8), floor=segment == 3)
+    frame_valid = torch.tensor([[True, True, True], [True, False, True]])
+    points, valid = backproject(depth, K, pose)
+    valid &= frame_valid[:, :, None, None]
+    want = detection_boxes(points, valid, det, max_points=64)
+    got = detection_boxes_from_depth(depth, K, pose, det, frame_valid=frame_valid, max_points=64)
+    assert want.valid[:, :, 1:].any() and not want.valid[1, 1].any()
+    for field in ("center", "size", "yaw", "pixels", "valid"):
+        assert torch.equal(getattr(want, field), getattr(got, field)), field
+
+
+def _gather_reference(points, valid, segment, group, max_points):
+    """``gather_instance_points`` as first written: a stable sort of every frame's pixels."""
+    b, t, h, w = segment.shape
+    slots, frames, area = group.shape[-1], b * t, h * w
+    seg = segment.reshape(frames, area)
+    pixel_group = group.reshape(frames, slots).gather(1, seg)
+    seg = torch.where(valid.reshape(frames, area) & (pixel_group != FLOOR_GROUP), seg, 0)
+    counts = torch.zeros(frames, slots, dtype=torch.long).scatter_add_(1, seg, torch.ones_like(seg))
+    order = torch.argsort(seg, dim=1, stable=True)
+    start = (counts.cumsum(1) - counts)[:, 1:, None]
+    n = counts[:, 1:, None]
+    k = torch.arange(max_points)
+    index = (start + torch.where(n > max_points, k * n // max_points, k)).clamp(max=area - 1)
+    pixel = order.gather(1, index.reshape(frames, -1))
+    gathered = points.reshape(frames, area, 3).gather(1, pixel[..., None].expand(-1, -1, 3))
+    shape = (b, t, slots - 1, max_points)
+    return gathered.reshape(*shape, 3), (k < n).reshape(shape), counts[:, 1:].reshape(b, t, -1)
+
+
+def test_gather_equals_a_sort_of_every_pixel():
+    rng = np.random.default_rng(6)
+    B, T, h, w, D = 2, 4, 20, 30, 6
+    points = torch.tensor(rng.normal(size=(B, T, h, w, 3)), dtype=torch.float32)
+    valid = torch.tensor(rng.random((B, T, h, w)) < 0.9)
+    segment = torch.tensor(rng.integers(0, D + 1, (B, T, h, w)))
+    segment[0, 0, :12] = 2  # a mask larger than max_points
+    group = torch.tensor(rng.choice([TARGET, OBJECT, FLOOR_GROUP], (B, T, D + 1)))
+    for max_points in (16, 400):
+        want = _gather_reference(points, valid, segment, group, max_points)
+        got = gather_instance_points(points, valid, segment, group, max_points)
+        assert torch.equal(want[1], got[1]) and torch.equal(want[2], got[2])
+        assert torch.equal(want[0][want[1]], got[0][got[1]])

@@ -12,8 +12,9 @@ from eval.scenes.procedural import generate_house
 from eval.scenes.vocabulary import FLOOR
 from eval.sim import render_batch, stack_scenes
 from perception.alignment import align_stage, mean_rotation, to_world, umeyama
-from perception.backproject import backproject
-from perception.occupancy import MIN_HITS, empty, inflate, planner_inputs, update
+from perception.backproject import backproject, backproject_pixels
+from perception.occupancy import (MIN_HITS, empty, inflate, planner_inputs, update,
+                                  update_from_depth)
 from perception.stage import StageBuffer
 from perception.types import MAX_STAGE_FRAMES, GeometryPrediction, StageFrames
 
@@ -167,6 +168,27 @@ def test_backproject_rendered_floor_and_camera(rendered):
     assert points[..., 2][valid].max() < max(s.wall_height for s in scenes) + 1e-3
 
 
+
+def test_backproject_planar_layout_and_chosen_pixels(rendered):
+    """The planar layout holds the same points; ``backproject_pixels`` gives the same points, to
+    the last bit, for chosen pixels (one frame entry broadcast over a row of pixels)."""
+    _, f = rendered
+    depth = f["depth"].clone()
+    depth[0, 0, :3] = math.nan  # invalid pixels come out as 0 either way
+    points, valid = backproject(depth, f["K"], f["pose"], stride=2)
+    planar, valid2 = backproject(depth, f["K"], f["pose"], stride=2, planar=True)
+    assert torch.equal(points, planar) and torch.equal(valid, valid2)
+    assert planar.movedim(-1, 0).is_contiguous() and points.is_contiguous()
+    full, ok = backproject(depth, f["K"], f["pose"])
+    S, T, h, w = depth.shape
+    gen = torch.Generator().manual_seed(0)
+    frame = torch.randint(0, S * T, (50, 1), generator=gen)
+    pixel = torch.randint(0, h * w, (50, 40), generator=gen)
+    pixel[0, :5] = torch.arange(5)  # the NaN pixels
+    chosen, chosen_ok = backproject_pixels(depth, f["K"], f["pose"], frame, pixel)
+    assert torch.equal(chosen, full.reshape(S * T, h * w, 3)[frame, pixel])
+    assert torch.equal(chosen_ok, ok.reshape(S * T, h * w)[frame, pixel])
+
 # ------------------------------------------------------------------------------ occupancy
 
 
@@ -202,6 +224,49 @@ def test_occupancy_batch_equals_loop(rendered):
         alone = occupancy(scenes, f, stride=2, episodes=[b])
         for field in ("obstacle", "floor", "explored"):
             assert torch.equal(getattr(together, field)[b], getattr(alone, field)[0]), field
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_occupancy_from_depth_matches_update(rendered, stride):
+    """``update_from_depth`` bins each ray straight from the depth: the map of the points, up to
+    the points within a rounding of a cell edge; missing frames (garbage cameras) are skipped, and
+    a camera off its map takes the points' path."""
+    scenes, f = rendered
+    f = {k: v.clone() for k, v in f.items()}
+    S, T = f["depth"].shape[:2]
+    frame_valid = torch.ones(S, T, dtype=torch.bool)
+    frame_valid[0, -2:] = False
+    f["K"][0, -2:] = 0.0
+    f["pose"][0, -1] = math.nan
+    origin = torch.tensor([s.grid.origin for s in scenes])
+    H = max(s.grid.shape[0] for s in scenes)
+    W = max(s.grid.shape[1] for s in scenes)
+    state = empty(S, (H, W), origin, scenes[0].grid.cell_size)
+    points, valid = backproject(f["depth"], f["K"], f["pose"], stride=stride)
+    valid &= frame_valid[:, :, None, None]
+    want = update(state, points, valid, f["floor"][..., ::stride, ::stride],
+                  eye=f["pose"][:, :, None, None, :3, 3])
+    got = update_from_depth(state, f["depth"], f["K"], f["pose"], frame_valid=frame_valid,
+                            floor_mask=f["floor"], stride=stride)
+    # the same points, cells and heights: only a nudged cell may differ, for a point within a
+    # rounding of a cell edge after the nudge (the oracle's faces lie on cell edges)
+    assert torch.equal(want.floor, got.floor) and torch.equal(want.explored, got.explored)
+    assert (want.obstacle - got.obstacle).abs().sum() <= 1e-4 * want.obstacle.sum()
+    # a camera off the map: the slow path, the same map as update exactly
+    # the map's corner just past every camera in x: the cameras off it, points ahead on it
+    cam_x = torch.where(frame_valid, f["pose"][:, :, 0, 3], -math.inf)
+    corner = torch.stack([cam_x.amax(1) + 0.5, origin[:, 1]], -1)
+    shifted = empty(S, (H, W), corner, scenes[0].grid.cell_size)
+    points, valid = backproject(f["depth"], f["K"], f["pose"], stride=stride, planar=True)
+    valid &= frame_valid[:, :, None, None]
+    want = update(shifted, points, valid, f["floor"][..., ::stride, ::stride],
+                  eye=torch.where(frame_valid[:, :, None], f["pose"][..., :3, 3],
+                                  torch.zeros(3))[:, :, None, None])
+    got = update_from_depth(shifted, f["depth"], f["K"], f["pose"], frame_valid=frame_valid,
+                            floor_mask=f["floor"], stride=stride)
+    assert want.explored.sum() > 500
+    for field in ("obstacle", "floor", "explored"):
+        assert torch.equal(getattr(want, field), getattr(got, field)), field
 
 
 def test_occupancy_point_classes():

@@ -5,6 +5,8 @@ cells (IoU >= 0.9), and the GSSL holds, with the right labels, the objects seen 
 frames. The scene is read only to score the result, never by the pipeline.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -17,8 +19,11 @@ from eval.sim import stack_scenes
 from perception import gssl as G
 from perception.backends.simulated import (SimulatedGeometry, SimulatedPerceptionConfig,
                                            SimulatedSegmentation)
-from perception.occupancy import planner_inputs
-from perception.pipeline import init, stage_update
+from perception.alignment import align_stage, to_world
+from perception.backproject import backproject
+from perception.instances import detection_boxes
+from perception.occupancy import planner_inputs, update
+from perception.pipeline import OCCUPANCY_STRIDE, init, stage_update
 
 from .conftest import PROCTHOR, procthor_available
 
@@ -35,7 +40,7 @@ def _scenes():
 
 
 @pytest.fixture(scope="module")
-def oracle_run():
+def oracle_inputs():
     scenes = _scenes()
     arrays = stack_scenes(scenes)
     rng = np.random.default_rng(0)
@@ -48,6 +53,12 @@ def oracle_run():
     pred = SimulatedGeometry(oracle, name="oracle").predict(frames, stage)
     det = SimulatedSegmentation(oracle, name="oracle").detect(frames, prompts, stage)
     kinds = G.goal_kinds([[CATEGORIES.index("chair")]] * len(scenes), [[]] * len(scenes))
+    return scenes, arrays, stage, frames, pred, det, kinds
+
+
+@pytest.fixture(scope="module")
+def oracle_run(oracle_inputs):
+    scenes, arrays, stage, frames, pred, det, kinds = oracle_inputs
     state = init(len(scenes), arrays.shape, np.asarray(arrays.origin), arrays.cell_size)
     state, alignment = stage_update(state, frames, pred, det, kinds)
     return scenes, arrays, stage, state, alignment
@@ -100,3 +111,30 @@ def test_stage_update_counts_frames_and_keeps_episodes_apart(oracle_run):
     alone, _ = stage_update(alone, frames, pred, det, kinds)
     torch.testing.assert_close(alone.gssl.center, one(state.gssl.center), atol=1e-4, rtol=0)
     assert torch.equal(alone.occupancy.obstacle, one(state.occupancy.obstacle))
+
+
+@pytest.mark.parametrize("stride", [1, OCCUPANCY_STRIDE])
+def test_stage_update_is_the_modules_composed(oracle_inputs, stride):
+    """``stage_update`` never forms every pixel's point; the same state as the modules' plain
+    functions composed on the points: ``backproject``, ``occupancy.update``,
+    ``detection_boxes``, ``gssl.update`` (the map up to a nudged point on a cell edge)."""
+    scenes, arrays, _, frames, pred, det, kinds = oracle_inputs
+    state = init(len(scenes), arrays.shape, np.asarray(arrays.origin), arrays.cell_size)
+    got, _ = stage_update(state, frames, pred, det, kinds, occupancy_stride=stride)
+    alignment = align_stage(pred, frames, floor_mask=det.floor)
+    depth, cam_to_world = to_world(pred, alignment)
+    points, valid = backproject(depth, pred.K, cam_to_world, stride=stride)
+    valid &= frames.valid[:, :, None, None]
+    occ = update(state.occupancy, points, valid, det.floor[..., ::stride, ::stride],
+                 eye=cam_to_world[:, :, None, None, :3, 3])
+    assert torch.equal(got.occupancy.floor, occ.floor)
+    assert torch.equal(got.occupancy.explored, occ.explored)
+    assert (got.occupancy.obstacle - occ.obstacle).abs().sum() <= 1e-4 * occ.obstacle.sum()
+    points, valid = backproject(depth, pred.K, cam_to_world)
+    valid &= frames.valid[:, :, None, None]
+    boxes = detection_boxes(points, valid, det)
+    ids = torch.arange(frames.valid.shape[1]).expand(frames.valid.shape)
+    gssl = G.update(state.gssl, boxes, ids, kinds, frame_valid=frames.valid)
+    for field in dataclasses.fields(G.GSSL):
+        a, b = getattr(got.gssl, field.name), getattr(gssl, field.name)
+        assert torch.equal(a.nan_to_num(-1), b.nan_to_num(-1)), field.name
