@@ -139,7 +139,9 @@ def hazard_speed(d_obstacle, params) -> np.ndarray:
 
 def plan_stage(obstacle, unknown, entities, pose, heading, params, grid, explore=None, order=1):
     layers = value_layers(obstacle, unknown, entities, pose, heading, params, grid, explore)
-    total = layers["total"]
+    xs, ys = cell_centers(grid)
+    near = np.hypot(xs[None, :] - pose[0], ys[:, None] - pose[1]) < _p(params)["min_goal_distance"]
+    total = np.where(near, 0.0, layers["total"])
     has_goal = bool(total.max() > 0)
     if has_goal:
         goal = to_world(grid, np.unravel_index(np.argmax(total), total.shape))

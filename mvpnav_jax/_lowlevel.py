@@ -34,8 +34,8 @@ _BIG = np.float32(1e30)
 class FloorCheck(NamedTuple):
     """Result of projecting a floor point into the current image."""
 
-    on_floor: jax.Array  # bool[] the pixel (or the image's bottom row below it) is floor
-    visible: jax.Array  # bool[] the point is in front of the camera and within the image's columns
+    on_floor: jax.Array  # bool[] the point is visible and its pixel is floor
+    visible: jax.Array  # bool[] the point is in front of the camera and projects inside the image
     pixel: jax.Array  # f32[2] (u, v) where it projects
 
 
@@ -133,9 +133,10 @@ def discrete_action(pose: jnp.ndarray, target: jnp.ndarray, params: PlannerParam
 def floor_check(point: jnp.ndarray, camera: CameraView, floor_height=0.0) -> FloorCheck:
     """Projects the floor point ``(x, y, floor_height)`` into the image: ``q = K (R p + t)``.
 
-    A point in front of the camera whose column is inside the image but whose row falls below the
-    image (near the feet, out of view) is checked at the bottom row of that column: the nearest
-    visible floor along the same bearing.
+    Only a point that lands inside the image is checked. One below it (near the feet: a level
+    camera at 0.88 m sees the floor from about 1.5 m on) is not visible, so it vetoes nothing:
+    checking the bottom row of its column instead would test the floor well beyond the point and
+    stop the agent beside every nearby obstacle.
     """
     p = jnp.array([point[0], point[1], floor_height], jnp.float32)
     q = camera.intrinsics @ (camera.rotation @ p + camera.translation)
@@ -143,7 +144,7 @@ def floor_check(point: jnp.ndarray, camera: CameraView, floor_height=0.0) -> Flo
     z = q[2]
     safe_z = jnp.where(z > 1e-6, z, 1.0)
     u, v = q[0] / safe_z, q[1] / safe_z
-    visible = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0)
+    visible = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     col = jnp.clip(jnp.floor(u), 0, w - 1).astype(jnp.int32)
     row = jnp.clip(jnp.floor(v), 0, h - 1).astype(jnp.int32)
     on_floor = visible & camera.floor[row, col]

@@ -41,6 +41,9 @@ class PlannerParams:
       stop_radius: STOP when the agent is this close to g_mid (straight-line distance).
       stg_lookahead: the short-term goal is the best cell within this distance of the agent.
       min_speed: the local solve's front speed near obstacles is ``1 - exp(-k_obstacle d)``, at least this.
+      min_goal_distance: g_mid is the best cell at least this far from the agent. A level camera at
+        0.88 m sees the floor from about 1.5 m on, so the cells at the agent's feet stay unknown
+        and form a frontier that would otherwise hold the argmax (not in the paper).
     """
 
     sigma_theta: jax.Array = math.radians(30.0)
@@ -58,6 +61,7 @@ class PlannerParams:
     stop_radius: jax.Array = 0.25
     stg_lookahead: jax.Array = 0.5
     min_speed: jax.Array = 0.1
+    min_goal_distance: jax.Array = 1.0
 
     def replace(self, **changes) -> "PlannerParams":
         """A copy with the given fields changed; an unknown name raises ``TypeError`` naming it."""

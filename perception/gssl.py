@@ -48,8 +48,8 @@ from .instances import DetectionBoxes
 from .obb import _footprint_parts, _footprint_parts_np, _iou_of_parts_np, canonical_yaw, pack_boxes
 
 __all__ = ["MAIN", "SUB", "NODE", "CLS_TYPES", "MIN_FRAMES", "GSSL", "empty", "goal_kinds",
-           "greedy_match", "update", "confirmed", "mark_explored", "set_scores", "suppress",
-           "to_entities"]
+           "greedy_match", "update", "confirmed", "prune", "mark_explored", "set_scores",
+           "suppress", "to_entities"]
 
 MAIN, SUB, NODE = 0, 1, 2  # entity kinds: the goal's main target, a sub-target, any other object
 CLS_TYPES = ("main", "sub", "node")  # the kinds' names in the GSSL JSON
@@ -334,6 +334,44 @@ def update(gssl: GSSL, boxes: DetectionBoxes, frame_ids: torch.Tensor, kinds: to
 def confirmed(gssl: GSSL, min_frames: int = MIN_FRAMES) -> torch.Tensor:
     """bool[B, N]: entities seen in at least ``min_frames`` distinct frames."""
     return gssl.valid & (gssl.frames_seen >= min_frames)
+
+
+def prune(gssl: GSSL, frame_now: torch.Tensor, max_age: int, min_frames: int = MIN_FRAMES
+          ) -> tuple[GSSL, torch.Tensor]:
+    """Free the slots of candidates that were never confirmed and not seen for ``max_age`` frames
+    (partial views and noise that would otherwise fill the list), keeping the order of the rest.
+
+    Args:
+      gssl: the list.
+      frame_now: i64[B], each episode's next frame id.
+      max_age: frames after its last detection an unconfirmed candidate is kept.
+      min_frames: distinct frames that confirm an entity.
+
+    Returns:
+      (the compacted list, i64[B, N] each old slot's new slot, -1 for a freed one).
+    """
+    keep = gssl.valid & (confirmed(gssl, min_frames)
+                         | (gssl.last_frame >= frame_now[:, None] - max_age))
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)  # kept slots first
+    new_slot = torch.where(keep, keep.long().cumsum(1) - 1, -1)
+    changes = {}
+    for field in dataclasses.fields(gssl):
+        value = getattr(gssl, field.name)
+        if field.name in ("count", "dropped"):
+            continue
+        index = order.reshape(order.shape + (1,) * (value.dim() - 2)).expand_as(value)
+        changes[field.name] = value.gather(1, index)
+    kept = keep.gather(1, order)
+    changes["valid"] = kept
+    pruned = dataclasses.replace(gssl, **changes, count=keep.sum(1))
+    empty_rows = empty(gssl.valid.shape[0], gssl.valid.shape[1], gssl.votes.shape[2])
+    # freed slots back to their empty values, so a new entity starts clean there
+    for name in changes:
+        if name != "valid":
+            fresh = getattr(empty_rows, name).to(changes[name].device)
+            mask = kept.reshape(kept.shape + (1,) * (changes[name].dim() - 2))
+            changes[name] = torch.where(mask, changes[name], fresh)
+    return dataclasses.replace(pruned, **changes), new_slot
 
 
 def mark_explored(gssl: GSSL, mask: torch.Tensor) -> GSSL:

@@ -46,6 +46,7 @@ NUDGE = 0.01  # metres an obstacle point is pushed away from the camera
 # still gets ~8 points per frame, a stray point (a depth edge artefact) 1. On rendered houses, 2
 # rather than 1 raised oracle obstacle precision (0.967 to 0.981 in one house) at no IoU cost.
 MIN_HITS = 2
+FLOOR_RATIO = 0.5  # obstacle points per floor point above which a cell is an obstacle
 
 
 @dataclasses.dataclass
@@ -358,7 +359,8 @@ def inflate(obstacle: torch.Tensor, agent_radius: float, cell_size: float) -> to
 
 
 def planner_inputs(state: OccupancyMap, agent_radius: float = 0.18, min_hits: int = MIN_HITS,
-                   min_floor_hits: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                   min_floor_hits: int = 1, floor_ratio: float = FLOOR_RATIO
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The planner's maps.
 
     Args:
@@ -366,11 +368,14 @@ def planner_inputs(state: OccupancyMap, agent_radius: float = 0.18, min_hits: in
       agent_radius: metres, the inflation radius.
       min_hits: obstacle points a cell needs to count as an obstacle.
       min_floor_hits: floor points a cell needs to count as free floor.
+      floor_ratio: a cell is an obstacle only with more than ``floor_ratio`` obstacle points per
+        floor point: depth noise and flying pixels scatter a few obstacle points over free floor
+        that is seen again and again, while the floor under a solid stays hidden.
 
     Returns:
       (obstacle, unknown, floor), bool[B, H, W] each: obstacle cells inflated by ``agent_radius``;
       cells never explored; free-floor cells that are not (uninflated) obstacles.
     """
-    occupied = state.obstacle >= min_hits
+    occupied = (state.obstacle >= min_hits) & (state.obstacle > floor_ratio * state.floor)
     floor = (state.floor >= min_floor_hits) & ~occupied
     return inflate(occupied, agent_radius, state.cell_size), ~state.explored, floor

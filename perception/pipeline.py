@@ -22,7 +22,8 @@ from .alignment import Alignment, align_stage, to_world
 from .instances import detection_boxes_from_depth
 from .types import Detections, GeometryPrediction, StageFrames
 
-__all__ = ["OCCUPANCY_STRIDE", "PerceptionState", "init", "stage_update"]
+__all__ = ["OCCUPANCY_STRIDE", "PerceptionState", "init", "stage_update", "select_rows",
+           "write_rows", "reset_rows"]
 
 # Pixel subsampling of the map's points. At 5 cm cells a 160 x 120 frame puts many points in each
 # nearby cell, so every other row and column (a quarter of the points, and of the map's cost)
@@ -60,8 +61,8 @@ def init(batch: int, grid_shape: tuple[int, int], origin, cell_size: float,
 
 def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPrediction,
                  detections: Detections, kinds: torch.Tensor, *, min_baseline: float = 0.3,
-                 iou_threshold: float = 0.15, occupancy_stride: int = OCCUPANCY_STRIDE
-                 ) -> tuple[PerceptionState, Alignment]:
+                 iou_threshold: float = 0.15, occupancy_stride: int = OCCUPANCY_STRIDE,
+                 map_range: float = 10.0) -> tuple[PerceptionState, Alignment]:
     """Fold one stage of frames into each episode's map and GSSL.
 
     The map takes every ``occupancy_stride``-th pixel row and column (``OCCUPANCY_STRIDE``),
@@ -79,6 +80,8 @@ def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPred
       min_baseline: metres of odometry baseline below which the scale comes from the camera height.
       iou_threshold: the GSSL's association threshold.
       occupancy_stride: pixel subsampling of the points binned into the map (1: every pixel).
+      map_range: metres of metric depth beyond which pixels stay out of the map (a geometry
+        model's error grows with distance); the boxes use every depth.
 
     Returns:
       (the new state, the stage's alignment: scale, rotation, translation and method per episode).
@@ -87,7 +90,7 @@ def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPred
     depth, cam_to_world = to_world(pred, alignment)
     occ = occupancy.update_from_depth(state.occupancy, depth, pred.K, cam_to_world,
                                       frame_valid=frames.valid, floor_mask=detections.floor,
-                                      stride=occupancy_stride)
+                                      stride=occupancy_stride, max_depth=map_range)
     boxes = detection_boxes_from_depth(depth, pred.K, cam_to_world, detections,
                                        frame_valid=frames.valid)
     frame_ids = state.frames_seen[:, None] + torch.arange(frames.valid.shape[1])
@@ -95,3 +98,46 @@ def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPred
                            iou_threshold=iou_threshold)
     seen = state.frames_seen + frames.valid.sum(1)
     return PerceptionState(occ, gssl, seen), alignment
+
+
+def _map_rows(state, fn):
+    """``state`` (a dataclass tree of [B, ...] tensors) with ``fn`` applied to every tensor."""
+    changes = {}
+    for field in dataclasses.fields(state):
+        value = getattr(state, field.name)
+        if isinstance(value, torch.Tensor):
+            changes[field.name] = fn(value)
+        elif dataclasses.is_dataclass(value):
+            changes[field.name] = _map_rows(value, fn)
+    return dataclasses.replace(state, **changes)
+
+
+def select_rows(state: PerceptionState, rows: torch.Tensor) -> PerceptionState:
+    """The episodes ``rows`` i64[E] of ``state``, as a new E-episode state (copies)."""
+    return _map_rows(state, lambda t: t[rows])
+
+
+def _tensors(state) -> list[torch.Tensor]:
+    """Every tensor of ``state`` (a dataclass tree), in field order."""
+    out = []
+    for field in dataclasses.fields(state):
+        value = getattr(state, field.name)
+        if isinstance(value, torch.Tensor):
+            out.append(value)
+        elif dataclasses.is_dataclass(value):
+            out.extend(_tensors(value))
+    return out
+
+
+def write_rows(state: PerceptionState, rows: torch.Tensor, part: PerceptionState) -> None:
+    """Write the E-episode ``part`` into episodes ``rows`` i64[E] of ``state``, in place."""
+    for whole, piece in zip(_tensors(state), _tensors(part), strict=True):
+        whole[rows] = piece.to(whole.dtype)
+
+
+def reset_rows(state: PerceptionState, rows: torch.Tensor, origin) -> None:
+    """Forget what episodes ``rows`` i64[E] have seen (new episodes take their slots), in place;
+    ``origin`` f32[E, 2] is their maps' corners."""
+    fresh = init(len(rows), state.occupancy.shape, origin, state.occupancy.cell_size,
+                 capacity=state.gssl.valid.shape[1])
+    write_rows(state, rows, fresh)

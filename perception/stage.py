@@ -88,26 +88,35 @@ class StageBuffer:
             self._data[k][b, slot] = v[b].to(self._data[k].dtype)
         self.count[b] += 1
 
-    def take(self) -> tuple[StageFrames, dict[str, torch.Tensor]]:
-        """The stage so far, then an empty buffer.
+    def take(self, episodes: torch.Tensor | None = None
+             ) -> tuple[StageFrames, dict[str, torch.Tensor]]:
+        """The stage so far of ``episodes`` bool[B] (None: all), whose frames are then dropped.
 
         Returns:
-          (frames, observations): ``StageFrames`` with T = the most frames any episode holds
-          (``valid`` marks each episode's own; missing frames are zeros), and the other added
-          fields as [B, T, ...] tensors.
+          (frames, observations): ``StageFrames`` of the E taken episodes (in batch order) with
+          T = the most frames any of them holds (``valid`` marks each episode's own; missing frames
+          are zeros), and the other added fields as [E, T, ...] tensors.
 
         Raises:
-          ValueError: nothing was added since the last take or reset.
+          ValueError: nothing was added since the last take or reset, or no episode is taken.
         """
         if not self._data:
             raise ValueError("the stage buffer holds no frames")
-        T = int(self.count.max())
-        data = {k: v[:, :T] for k, v in self._data.items()}
+        rows = (torch.arange(self.batch_size) if episodes is None
+                else torch.as_tensor(episodes, dtype=torch.bool).nonzero().flatten())
+        if rows.numel() == 0:
+            raise ValueError("take: no episode selected")
+        count = self.count[rows]
+        T = max(int(count.max()), 1)
+        data = {k: v[rows, :T] for k, v in self._data.items()}
         device = data["rgb"].device
-        valid = (torch.arange(T)[None, :] < self.count[:, None]).to(device)
+        valid = (torch.arange(T)[None, :] < count[:, None]).to(device)
         frames = StageFrames(rgb=data.pop("rgb"), cam_to_world=data.pop("cam_to_world"),
-                             valid=valid, camera_height=self.camera_height.to(device, copy=True))
-        self.reset()
+                             valid=valid, camera_height=self.camera_height[rows].to(device))
+        if episodes is None:
+            self.reset()
+        else:
+            self.count[rows] = 0
         return frames, data
 
     def reset(self, episodes: torch.Tensor | None = None) -> None:

@@ -371,3 +371,22 @@ def test_perception_imports_no_jax_until_the_export():
     code = ("import sys, perception.obb, perception.instances, perception.gssl, "
             "perception.gssl_json; assert 'jax' not in sys.modules, sorted(sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
+
+
+def test_prune_frees_stale_candidates_and_keeps_the_rest_in_order():
+    g = G.empty(2, 5)
+    valid = torch.tensor([[True, True, True, False, False], [True, True, False, False, False]])
+    seen = torch.tensor([[3, 1, 1, 0, 0], [1, 5, 0, 0, 0]], dtype=torch.int32)
+    last = torch.tensor([[2, 3, 40, -1, -1], [45, 1, -1, -1, -1]])
+    centre = torch.arange(30, dtype=torch.float32).reshape(2, 5, 3)
+    g = dataclasses.replace(g, valid=valid, frames_seen=seen, last_frame=last, center=centre,
+                            count=torch.tensor([3, 2]))
+    pruned, new_slot = G.prune(g, torch.tensor([50, 50]), max_age=30)
+    # episode 0: slot 0 confirmed (kept), slot 1 stale (freed), slot 2 recent (kept)
+    assert new_slot[0].tolist() == [0, -1, 1, -1, -1]
+    assert pruned.valid[0].tolist() == [True, True, False, False, False]
+    assert torch.equal(pruned.center[0, :2], centre[0, [0, 2]])
+    assert pruned.count.tolist() == [2, 2] and pruned.last_frame[0, 2].item() == -1
+    assert (pruned.center[0, 2:] == 0).all()  # freed slots start clean
+    # episode 1: both kept (a recent candidate and a confirmed entity)
+    assert new_slot[1].tolist() == [0, 1, -1, -1, -1]

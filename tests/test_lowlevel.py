@@ -82,6 +82,9 @@ def test_floor_check_projects_with_K_R_t():
     assert bool(far.visible) and not bool(far.on_floor)
     # Behind the camera: not visible.
     assert not bool(mj.floor_check(jnp.array([-2.0, 0.0]), cam).visible)
+    # At the feet, below the image's bottom row: not visible either, so nothing to veto.
+    near = mj.floor_check(jnp.array([0.3, 0.0]), cam)
+    assert float(near.pixel[1]) > h and not bool(near.visible) and not bool(near.on_floor)
 
 
 def test_floor_check_vetoes_forward_moves():
@@ -182,3 +185,27 @@ def test_batched_planning_step_is_identical_across_strategies(synthetic_maps):
 def test_unknown_strategy_is_an_error():
     with pytest.raises(ValueError, match="warp"):
         mj.batched(lambda x: x, "warp")
+
+
+def test_plan_stage_goal_override_replaces_argmax_only_where_asked(synthetic_maps):
+    m = synthetic_maps[0]
+    ents = mj.Entities.empty(2)
+    free = np.argwhere(~m.obstacle)
+    goal = np.asarray(m.grid.cell_to_world(free[len(free) // 2]))
+    plain = mj.plan_stage(m.obstacle, m.unknown, ents, m.pose, 0.0, P, m.grid)
+    off = mj.plan_stage(m.obstacle, m.unknown, ents, m.pose, 0.0, P, m.grid, None, goal, False)
+    on = mj.plan_stage(m.obstacle, m.unknown, ents, m.pose, 0.0, P, m.grid, None, goal, True)
+    np.testing.assert_array_equal(off.goal, plain.goal)
+    np.testing.assert_allclose(on.goal, goal)
+    assert bool(on.has_goal)
+    cell = m.grid.world_to_cell(goal)
+    assert float(on.field[cell[0], cell[1]]) == 0.0
+
+
+def test_plan_stage_goal_keeps_min_goal_distance_from_the_agent(synthetic_maps):
+    m = synthetic_maps[0]
+    ents = mj.Entities.from_lists([m.pose[:2]], [[0.5, 0.5]], [1.0], capacity=2)  # at the agent
+    near = mj.plan_stage(m.obstacle, m.unknown, ents, m.pose, 0.0, P.replace(min_goal_distance=0.0), m.grid)
+    far = mj.plan_stage(m.obstacle, m.unknown, ents, m.pose, 0.0, P.replace(min_goal_distance=1.0), m.grid)
+    assert float(jnp.linalg.norm(near.goal - m.pose[:2])) < 1.0
+    assert float(jnp.linalg.norm(far.goal - m.pose[:2])) >= 1.0 - 1e-4

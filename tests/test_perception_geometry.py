@@ -508,3 +508,20 @@ def test_stage_buffer_limit_and_take():
     assert frames.valid.tolist() == [[True], [False], [True]] and obs == {}
     with pytest.raises(ValueError, match="at most 30|1..30"):
         StageBuffer(0.88, batch_size=2, capacity=MAX_STAGE_FRAMES + 1)
+
+
+def test_stage_buffer_takes_some_episodes_and_keeps_the_others():
+    B, h, w = 3, 2, 2
+    buf = StageBuffer(torch.tensor([0.88, 1.0, 1.2]))
+    for k in range(4):
+        buf.add(torch.full((B, h, w, 3), k, dtype=torch.uint8), torch.eye(4).repeat(B, 1, 1),
+                torch.tensor([True, k < 2, True]), depth=torch.full((B, h, w), float(k)))
+    frames, obs = buf.take(torch.tensor([False, True, True]))
+    assert frames.valid.tolist() == [[True, True, False, False], [True] * 4]
+    assert frames.camera_height.tolist() == pytest.approx([1.0, 1.2])
+    assert obs["depth"][1, :, 0, 0].tolist() == [0.0, 1.0, 2.0, 3.0]
+    assert buf.count.tolist() == [4, 0, 0]
+    frames, obs = buf.take(torch.tensor([True, False, False]))
+    assert frames.valid.shape == (1, 4) and obs["depth"][0, 3, 0, 0].item() == 3.0
+    with pytest.raises(ValueError, match="no episode"):
+        buf.take(torch.zeros(3, dtype=torch.bool))

@@ -138,3 +138,24 @@ def test_stage_update_is_the_modules_composed(oracle_inputs, stride):
     for field in dataclasses.fields(G.GSSL):
         a, b = getattr(got.gssl, field.name), getattr(gssl, field.name)
         assert torch.equal(a.nan_to_num(-1), b.nan_to_num(-1)), field.name
+
+
+def test_rows_select_write_and_reset_round_trip():
+    from perception.pipeline import init, reset_rows, select_rows, write_rows
+
+    state = init(3, (4, 5), torch.zeros(3, 2), 0.05, capacity=6)
+    state.occupancy.obstacle[:] = torch.arange(3)[:, None, None]
+    state.gssl.valid[1, 2] = True
+    state.frames_seen[:] = torch.tensor([7, 8, 9])
+    part = select_rows(state, torch.tensor([2, 1]))
+    assert part.occupancy.obstacle[:, 0, 0].tolist() == [2, 1]
+    assert part.gssl.valid[1, 2] and part.frames_seen.tolist() == [9, 8]
+    part.frames_seen += 100
+    assert state.frames_seen.tolist() == [7, 8, 9]  # a copy
+    write_rows(state, torch.tensor([2, 1]), part)
+    assert state.frames_seen.tolist() == [7, 108, 109]
+    reset_rows(state, torch.tensor([1]), torch.tensor([[1.0, 2.0]]))
+    assert state.frames_seen.tolist() == [7, 0, 109]
+    assert not state.gssl.valid[1].any() and state.occupancy.obstacle[1].sum() == 0
+    assert state.occupancy.origin[1].tolist() == [1.0, 2.0]
+    assert state.occupancy.obstacle[2, 0, 0] == 2
