@@ -20,6 +20,37 @@ def _scene_source_args(p: argparse.ArgumentParser, default: str | None = "proced
                    help="ProcTHOR asset database (default: %(default)s)")
 
 
+def _run_args(p: argparse.ArgumentParser) -> None:
+    """The options of an evaluation run: a config, its run keys as flags, key=value overrides."""
+    p.add_argument("--config", type=Path, default=None,
+                   help="YAML config (default: the built-in defaults, configs/default.yaml)")
+    p.add_argument("--scenes", help="procedural[:N] (default) or a ProcTHOR file or folder")
+    p.add_argument("--asset-db", type=Path, help="ProcTHOR asset database (default: "
+                   f"{DEFAULT_ASSET_DB} for ProcTHOR scenes)")
+    p.add_argument("--episodes", type=int, help="episodes in all")
+    p.add_argument("--seed", type=int, help="the run's seed (episodes and noise)")
+    p.add_argument("--batch-size", type=int, help="episode slots simulated at once")
+    p.add_argument("--out", type=Path, help="output folder")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="config overrides, e.g. planner.replan_radius=2.5 agent.llm_rating=false")
+
+
+def _load_run_config(args: argparse.Namespace):
+    """The config: the file, then the flags (as run.* keys), then the key=value overrides."""
+    from .config import load_config
+
+    flags = {"scenes": args.scenes, "episodes": args.episodes, "seed": args.seed,
+             "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db}
+    overrides = [f"run.{k}={v}" for k, v in flags.items() if v is not None]
+    cfg = load_config(args.config, overrides + list(args.overrides))
+    if cfg.run.scenes.split(":")[0] != "procedural" and cfg.run.asset_db is None \
+            and DEFAULT_ASSET_DB.exists():
+        from .config import apply_overrides
+
+        cfg = apply_overrides(cfg, [f"run.asset_db={DEFAULT_ASSET_DB}"])
+    return cfg
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mvpnav", description="MVP-Nav planning and evaluation")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -46,6 +77,22 @@ def _parser() -> argparse.ArgumentParser:
         b.add_argument("--repeats", type=int, default=repeats, help="repeats; medians are reported")
         b.add_argument("--out", type=Path, default=Path(f"bench-results/{target}.json"))
 
+    ev = sub.add_parser("eval", help="evaluate MVP-Nav on ObjectNav episodes")
+    _run_args(ev)
+    ev.add_argument("--resume", action="store_true",
+                    help="continue the run in --out after a crash, a kill or Ctrl-C")
+    ab = sub.add_parser("ablate", help="the paper's ablations on the same episodes, as its table")
+    _run_args(ab)
+    ab.add_argument("--ablations", type=Path, default=None,
+                    help="YAML of named override lists (default: configs/ablations.yaml)")
+    ab.add_argument("--only", default=None, help="comma-separated ablation names to run")
+    ab.add_argument("--resume", action="store_true", help="continue each ablation's run")
+    b = bench_sub.add_parser("eval", help="episodes per hour: the batched agent against the "
+                             "sequential reference loop")
+    _run_args(b)
+    b.add_argument("--reference-episodes", type=int, default=4,
+                   help="episodes the sequential reference loop runs")
+
     scenes = sub.add_parser("scenes", help="look at, generate and convert houses")
     scenes_sub = scenes.add_subparsers(dest="action", required=True)
     show = scenes_sub.add_parser("show", help="draw a house from above and a first-person view")
@@ -69,17 +116,46 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run a command; a bad input (file, key or value) prints its message and returns 2."""
     parser = _parser()
-    args = parser.parse_args(argv)
+    # key=value overrides may also follow options (``--resume key=value``)
+    args, extra = parser.parse_known_args(argv)
+    loose = [e for e in extra if e.startswith("-") or "=" not in e]
+    if loose or (extra and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(loose or extra)}")
+    if extra:
+        args.overrides = list(args.overrides) + extra
+    from .scheduler import ResumeError
+
     try:
         return _run(args)
-    except (ValueError, KeyError, FileNotFoundError) as err:
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError, ResumeError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"mvpnav: error: {message}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("mvpnav: interrupted; the finished episodes are saved, continue with --resume",
+              file=sys.stderr)
+        return 130
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.command == "bench" and args.target == "kernels":
+    if args.command in ("eval", "ablate") or (args.command == "bench" and args.target == "eval"):
+        cfg = _load_run_config(args)
+        if args.command == "eval":
+            from .run_eval import print_results, run_eval
+
+            summary = run_eval(cfg, resume=args.resume)
+            print_results(summary)
+            print(f"results in {cfg.run.out}/ (episodes.jsonl, summary.json, report.md)")
+        elif args.command == "ablate":
+            from .ablate import run_ablations
+
+            only = args.only.split(",") if args.only else None
+            print(run_ablations(cfg, args.ablations, only, resume=args.resume))
+        else:
+            from .bench_eval import run as bench_eval
+
+            bench_eval(cfg, args.reference_episodes)
+    elif args.command == "bench" and args.target == "kernels":
         from mvpnav_jax import configure_host_devices
 
         configure_host_devices()

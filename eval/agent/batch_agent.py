@@ -1,0 +1,534 @@
+"""The MVP-Nav agent (the paper's Algorithm 1) for B episodes at once, one slot each.
+
+Per episode: the opening scan (a full turn in place), then stages. A stage ends after
+``stage_max_steps`` steps (its frames fill the stage buffer), when the agent comes within
+``replan_radius`` of g_mid (the paper starts the next reasoning there), when it reaches g_mid, or
+after a recovery. At a stage's end its frames go through the perception backends and
+``perception.pipeline.stage_update`` (map and GSSL), the reasoning backend scores the new
+entities and picks the mode and direction, and the planner fixes g_mid and its global field.
+Every step the planner picks the action toward the short-term goal, with the floor-mask safety
+check. In find mode, once the agent is within ``judge_radius`` of the target's box, judge mode
+turns it toward the target and asks the reasoning backend to verify: confirmed, it calls STOP;
+rejected, the entity is suppressed (exported with a low score) and exploration goes on.
+Collisions mark the cells the agent tried to enter in its own map; no progress for
+``stuck_steps`` steps starts a scripted recovery.
+
+What the agent reads: its frames (through the perception backends), odometry (its pose), its own
+map and GSSL. The simulated backends stand in for the foundation models and read the renderer's
+ground truth, with noise (``perception.backends.simulated``); the simulated judge reads how much
+of the judge frame truly shows the goal category (``JudgeRequest.evidence``), standing in for a
+VLM looking at it. Nothing else reads the scene.
+
+Legend: ``B`` slots, ``H, W`` map, ``h, w`` image, ``C`` categories.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+
+from eval.episodes import Episode, goal_distance_field
+from eval.metrics import episode_metrics
+from eval.scenes import Scene
+from eval.scenes.vocabulary import CATEGORIES, category_id
+from eval.sim import CameraConfig, SceneArrays, SimConfig, SimState, render_batch, reset, step
+from mvpnav_jax import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView
+from perception import gssl as G
+from perception import occupancy
+from perception.backends import RenderedStage
+from perception.pipeline import init, reset_rows, select_rows, stage_update, write_rows
+from perception.reasoning import (DIRECTION_OFFSETS, DIRECTIONS, JudgeRequest, Reasoner,
+                                  StageQuery)
+from perception.gssl_json import gssl_json
+from perception.stage import StageBuffer
+
+from .mapping import approach_point, box_distance, entity_view, frontier_sectors, wrap
+from .planning import Planner
+from .settings import AgentSettings
+
+__all__ = ["EpisodeJob", "EpisodeOutcome", "BatchAgent", "SCAN", "NAVIGATE", "JUDGE", "RECOVER"]
+
+SCAN, NAVIGATE, JUDGE, RECOVER = "scan", "navigate", "judge", "recover"
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeJob:
+    """One episode to run: ``key`` "scene/episode", its scene's index in the stacked arrays and
+    its own seed (every random stream of the episode derives from it)."""
+
+    key: str
+    episode: Episode
+    scene_index: int
+    seed: int
+
+
+@dataclasses.dataclass
+class EpisodeOutcome:
+    """A finished episode: its record (metrics and what happened), the path and, for the first
+    decision of sampled episodes, the value layers."""
+
+    job: EpisodeJob
+    record: dict
+    trajectory: np.ndarray  # f32[T, 2] world (x, y)
+    snapshot: dict | None = None
+
+
+@dataclasses.dataclass
+class _Slot:
+    """One slot's episode bookkeeping (host side)."""
+
+    job: EpisodeJob
+    main: tuple[int, ...]
+    sub: tuple[int, ...]
+    phase: str = SCAN
+    todo: int = 0  # scan turns left, or recovery steps left
+    stage: int = 0
+    stage_steps: int = 0
+    needs_stage: bool = False
+    mode: str = "explore"
+    target: int = -1  # GSSL slot of the find-mode target
+    goal_far: bool = True  # g_mid was beyond replan_radius when planned
+    judge_turns: int = 0
+    judge_attempts: int = 0
+    stuck_from: np.ndarray | None = None
+    stuck_count: int = 0
+    recovery_turn: int = TURN_LEFT
+    fallbacks: list = dataclasses.field(default_factory=list)
+    positions: list = dataclasses.field(default_factory=list)
+    decisions: int = 0
+    rng: np.random.Generator | None = None
+    snapshot: dict | None = None
+    want_snapshot: bool = False
+
+
+class BatchAgent:
+    """B slots of the MVP-Nav loop over scenes stacked in ``arrays``.
+
+    Args:
+      scenes: the scenes, in the order of ``arrays``.
+      arrays: ``eval.sim.stack_scenes(scenes)``.
+      settings: the loop's settings.
+      geometry, segmentation: perception backends (``perception.backends.make_backends``).
+      reasoner: a ``perception.reasoning.Reasoner``.
+      batch_size: B.
+      camera: the camera (at the protocol's height).
+    """
+
+    def __init__(self, scenes: list[Scene], arrays: SceneArrays, settings: AgentSettings,
+                 geometry, segmentation, reasoner: Reasoner, batch_size: int,
+                 camera: CameraConfig | None = None):
+        self.scenes, self.arrays, self.settings = scenes, arrays, settings
+        self.geometry, self.segmentation, self.reasoner = geometry, segmentation, reasoner
+        self.B = B = batch_size
+        self.camera = camera or settings.protocol.camera()
+        self.sim_config = settings.protocol.sim_config()
+        self.cell = arrays.cell_size
+        self.shape = arrays.shape
+        H, W = self.shape
+        self.planner = Planner(self.shape, self.cell, settings.params, B,
+                               floor_check=settings.semantic_reprojection)
+        self.corner = np.array(arrays.origin, np.float32)  # [S, 2] each scene's map corner
+        self.slots: list[_Slot | None] = [None] * B
+        self.sim = jax.vmap(reset)(jnp.zeros(B, jnp.int32), jnp.zeros((B, 2)), jnp.zeros(B))
+        self.sim = dataclasses.replace(self.sim, done=jnp.ones(B, bool))
+        self.perception = init(B, self.shape, np.zeros((B, 2), np.float32), self.cell,
+                               capacity=settings.gssl_capacity)
+        self.buffer = StageBuffer(settings.protocol.camera_height, batch_size=B,
+                                  capacity=settings.stage_max_frames)
+        self.kinds = torch.full((B, len(CATEGORIES)), G.NODE, dtype=torch.long)
+        self.obstacle = np.zeros((B, H, W), bool)
+        self.unknown = np.ones((B, H, W), bool)
+        self.collision = np.zeros((B, H, W), bool)
+        # host arrays: uncommitted inputs let the planner place them on any of the host devices
+        self.field = np.full((B, H, W), np.inf, np.float32)
+        self.goal = np.zeros((B, 2), np.float32)
+        self.obs = None  # the latest frame of every slot (numpy)
+        self._goal_fields: dict[tuple[int, str], np.ndarray] = {}
+        arrays_, cam, cfg = arrays, self.camera, self.sim_config
+
+        def advance(state: SimState, actions):
+            state = jax.vmap(lambda s, a: step(arrays_, s, a, cfg))(state, actions)
+            return state, render_batch(arrays_, state.scene, state.pose, cam)
+
+        self._advance = jax.jit(advance)
+
+    # ------------------------------------------------------------------ slots
+
+    def free_slots(self) -> list[int]:
+        """Slots without an episode."""
+        return [b for b, s in enumerate(self.slots) if s is None]
+
+    @property
+    def busy(self) -> bool:
+        return any(s is not None for s in self.slots)
+
+    def start(self, slot: int, job: EpisodeJob, snapshot: bool = False) -> None:
+        """Begin ``job`` in ``slot`` (free); ``snapshot`` keeps its first value map."""
+        spec = self.reasoner.parse_goal(job.episode.object_category)
+        s = _Slot(job=job, main=spec.main, sub=spec.sub, todo=self.settings.turns_per_scan,
+                  rng=np.random.default_rng(job.seed), want_snapshot=snapshot)
+        s.positions.append(np.asarray(job.episode.start_position, np.float32))
+        self.slots[slot] = s
+        ep = job.episode
+        fresh = reset(jnp.int32(job.scene_index), jnp.asarray(ep.start_position, jnp.float32),
+                      jnp.float32(ep.start_yaw))
+        self.sim = jax.tree_util.tree_map(lambda a, v: a.at[slot].set(v), self.sim, fresh)
+        rows = torch.tensor([slot])
+        reset_rows(self.perception, rows, torch.as_tensor(self.corner[job.scene_index][None]))
+        self.buffer.reset(torch.arange(self.B) == slot)
+        self.kinds[slot] = G.goal_kinds([spec.main], [spec.sub])[0]
+        self.obstacle[slot], self.unknown[slot], self.collision[slot] = False, True, False
+        self.goal[slot] = 0.0
+
+    # ------------------------------------------------------------------ the loop
+
+    def step(self) -> list[EpisodeOutcome]:
+        """One action for every busy slot; returns the episodes that ended."""
+        if not self.busy:
+            return []
+        staged = [b for b, s in enumerate(self.slots)
+                  if s is not None and s.needs_stage and s.phase == NAVIGATE]
+        if staged:
+            self._end_stages(staged)
+        # a judge scan or a recovery that fills the buffer: its frames go to the map, the plan
+        # waits for the phase's end
+        full = [b for b, s in enumerate(self.slots)
+                if s is not None and s.phase != NAVIGATE and bool(self.buffer.full[b])]
+        if full:
+            self._perceive(full)
+        poses = np.asarray(self.sim.pose, np.float32)
+        local = self._local(poses)
+        plan = None
+        if any(s is not None and s.phase == NAVIGATE for s in self.slots):
+            plan = self.planner.step(self.obstacle, self.field, self.goal, local, self._camera())
+            plan_action = np.asarray(plan.action)
+        actions = np.full(self.B, STOP, np.int32)
+        for b, s in enumerate(self.slots):
+            if s is not None:
+                actions[b] = self._action(b, s, local[b], plan_action[b] if plan else STOP)
+        self.sim, obs = self._advance(self.sim, jnp.asarray(actions))
+        self.obs = jax.tree_util.tree_map(np.array, obs)  # writable copies, for torch
+        return self._after_step(actions)
+
+    def _action(self, b: int, s: _Slot, pose: np.ndarray, planned: int) -> int:
+        """The slot's action this step (phase logic)."""
+        cfg = self.settings
+        if s.phase == SCAN:
+            s.todo -= 1
+            if s.todo <= 0:
+                s.phase, s.needs_stage = NAVIGATE, True
+            return TURN_LEFT
+        if s.phase == RECOVER:
+            s.todo -= 1
+            if s.todo <= 0:
+                s.phase, s.needs_stage = NAVIGATE, True
+            return MOVE_FORWARD if s.todo < 2 else s.recovery_turn
+        if s.phase == NAVIGATE and s.mode == "find" and s.target >= 0:
+            if self._target_gap(b, s, pose) <= cfg.judge_radius:
+                s.phase, s.judge_turns = JUDGE, 0
+        if s.phase == JUDGE:
+            return self._judge(b, s, pose)
+        if planned == STOP:  # g_mid reached: the next stage plans anew; look around meanwhile
+            s.needs_stage = True
+            return TURN_LEFT
+        return int(planned)
+
+    def _judge(self, b: int, s: _Slot, pose: np.ndarray) -> int:
+        """Face the target, then verify it: STOP, or suppress it and explore on."""
+        if s.target < 0:  # the target was pruned from the GSSL meanwhile
+            s.phase, s.mode, s.needs_stage = NAVIGATE, "explore", True
+            return TURN_LEFT
+        center = self.perception.gssl.center[b, s.target].numpy()[:2] - self._corner(b)
+        err = float(wrap(math.atan2(center[1] - pose[1], center[0] - pose[0]) - pose[2]))
+        if abs(err) > self.settings.turn_angle / 2 and s.judge_turns < self.settings.judge_max_turns:
+            s.judge_turns += 1
+            return TURN_LEFT if err > 0 else TURN_RIGHT
+        verdict = self.reasoner.verify(JudgeRequest(
+            episode_key=s.job.key, attempt=s.judge_attempts, goal=self._goal_spec(s),
+            label=int(self.perception.gssl.label[b, s.target]), evidence=self._evidence(b, s),
+            images=self.obs.rgb[b][None] if self.obs is not None else None))
+        s.judge_attempts += 1
+        if verdict.fallback:
+            s.fallbacks.append(verdict.fallback)
+        if verdict.confirmed:
+            return STOP
+        rows = torch.zeros(self.B, self.perception.gssl.valid.shape[1], dtype=torch.bool)
+        rows[b, s.target] = True
+        self.perception.gssl = G.suppress(self.perception.gssl, rows)
+        s.phase, s.mode, s.target, s.needs_stage = NAVIGATE, "explore", -1, True
+        return TURN_LEFT
+
+    def _evidence(self, b: int, s: _Slot) -> float:
+        """SIMULATION STAND-IN for what a VLM sees in the judge frame: the fraction of its pixels
+        that truly show the goal category (from the renderer)."""
+        if self.obs is None:
+            return 0.0
+        return float(np.isin(self.obs.category[b], s.main).mean())
+
+    def _after_step(self, actions: np.ndarray) -> list[EpisodeOutcome]:
+        """Frames into the stage buffers, collisions into the maps, stage and episode ends."""
+        cfg = self.settings
+        active = torch.tensor([s is not None for s in self.slots])
+        o = self.obs
+        self.buffer.add(torch.from_numpy(o.rgb), torch.from_numpy(o.camera_pose), active,
+                        depth=torch.from_numpy(o.depth), category=torch.from_numpy(o.category),
+                        instance=torch.from_numpy(o.instance), K=torch.from_numpy(o.K))
+        poses = np.asarray(self.sim.pose, np.float32)
+        local = self._local(poses)
+        collided = np.asarray(self.sim.collided)
+        done = np.asarray(self.sim.done)
+        finished = []
+        for b, s in enumerate(self.slots):
+            if s is None:
+                continue
+            s.positions.append(poses[b, :2].copy())
+            if done[b]:
+                finished.append(self._finish(b, s))
+                continue
+            if collided[b]:
+                self._mark_collision(b, local[b])
+            if s.phase != NAVIGATE:
+                continue
+            s.stage_steps += 1
+            gap = float(np.hypot(*(local[b, :2] - self.goal[b])))
+            entering = s.goal_far and gap <= float(cfg.params.replan_radius)
+            if entering and s.mode == "explore" and s.stage_steps >= cfg.min_stage_steps:
+                s.needs_stage = True
+            if (s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b])
+                    or cfg.replan_every_step):
+                s.needs_stage = True
+            self._check_stuck(b, s, local[b])
+        return finished
+
+    def _check_stuck(self, b: int, s: _Slot, pose: np.ndarray) -> None:
+        """Start a recovery after ``stuck_steps`` steps without ``stuck_distance`` of progress."""
+        cfg = self.settings
+        if s.stuck_from is None:
+            s.stuck_from, s.stuck_count = pose[:2].copy(), 0
+            return
+        s.stuck_count += 1
+        if s.stuck_count < cfg.stuck_steps:
+            return
+        moved = float(np.hypot(*(pose[:2] - s.stuck_from)))
+        s.stuck_from, s.stuck_count = pose[:2].copy(), 0
+        if moved < cfg.stuck_distance:
+            s.phase, s.todo = RECOVER, cfg.recovery_steps
+            s.recovery_turn = TURN_LEFT if s.rng.random() < 0.5 else TURN_RIGHT
+            s.needs_stage = False
+
+    def _mark_collision(self, b: int, pose: np.ndarray) -> None:
+        """Mark where the agent tried to go as an obstacle in its own map (the robot felt it)."""
+        step_ = self.settings.protocol.forward_step
+        ahead = pose[:2] + step_ * np.array([math.cos(pose[2]), math.sin(pose[2])])
+        r = self.settings.collision_radius + self.settings.protocol.agent_radius
+        H, W = self.shape
+        n = int(math.ceil(r / self.cell))
+        ci, cj = int(ahead[1] / self.cell), int(ahead[0] / self.cell)
+        i0, i1, j0, j1 = max(ci - n, 0), min(ci + n + 1, H), max(cj - n, 0), min(cj + n + 1, W)
+        if i0 >= i1 or j0 >= j1:
+            return
+        ii, jj = np.mgrid[i0:i1, j0:j1]
+        near = np.hypot((jj + 0.5) * self.cell - ahead[0], (ii + 0.5) * self.cell - ahead[1]) <= r
+        # never under the agent itself: its own cell stays free so it can turn away
+        here = np.hypot((jj + 0.5) * self.cell - pose[0], (ii + 0.5) * self.cell - pose[1])
+        near &= here > self.settings.protocol.agent_radius
+        self.collision[b, i0:i1, j0:j1] |= near
+        self.obstacle[b, i0:i1, j0:j1] |= near
+
+    # ------------------------------------------------------------------ stages
+
+    def _end_stages(self, rows: list[int]) -> None:
+        """Perception, reasoning and a stage plan for the slots ``rows``."""
+        cfg = self.settings
+        mask = torch.zeros(self.B, dtype=torch.bool)
+        mask[rows] = True
+        have = self.buffer.count[rows] > 0
+        index = torch.tensor(rows)
+        if bool(have.any()):
+            self._perceive([r for r, h in zip(rows, have.tolist()) if h])
+        sub = select_rows(self.perception, index)
+        obstacle, unknown, _ = occupancy.planner_inputs(sub.occupancy, cfg.protocol.agent_radius)
+        obstacle = obstacle.numpy() | self.collision[rows]
+        self.obstacle[rows], self.unknown[rows] = obstacle, unknown.numpy()
+        poses = self._local(np.asarray(self.sim.pose, np.float32))[rows]
+        decisions = self.reasoner.decide([self._query(b, poses[k]) for k, b in enumerate(rows)])
+        headings, explore = np.zeros(len(rows), np.float32), np.zeros(len(rows), np.float32)
+        goal = np.zeros((len(rows), 2), np.float32)
+        use_goal = np.zeros(len(rows), bool)
+        scores = torch.full(self.perception.gssl.score.shape, math.nan)
+        scored = torch.zeros_like(scores, dtype=torch.bool)
+        for k, (b, d) in enumerate(zip(rows, decisions)):
+            s = self.slots[b]
+            view = entity_view(self.perception.gssl, b, self._corner(b))
+            if len(view.slot):
+                scores[b, view.slot] = torch.from_numpy(np.asarray(d.scores, np.float32))
+                scored[b, view.slot] = True
+            if d.fallback:
+                s.fallbacks.append(d.fallback)
+            s.mode = d.mode if d.target >= 0 or d.mode == "explore" else "explore"
+            s.target = int(view.slot[d.target]) if s.mode == "find" else -1
+            if s.mode == "find":
+                center = view.center[d.target]
+                headings[k] = math.atan2(center[1] - poses[k, 1], center[0] - poses[k, 0])
+                point = approach_point(self.obstacle[b], poses[k], center, view.size[d.target],
+                                       float(self.perception.gssl.yaw[b, s.target]),
+                                       0.7 * cfg.judge_radius, self.cell)
+                if point is not None:
+                    goal[k], use_goal[k] = point, True
+            else:
+                headings[k] = poses[k, 2] + DIRECTION_OFFSETS[DIRECTIONS.index(d.direction)]
+                explore[k] = 1.0
+            s.decisions += 1
+        self.perception.gssl = G.set_scores(self.perception.gssl, scores, scored)
+        entities = G.to_entities(select_rows(self.perception, index).gssl, cfg.planner_entities)
+        plan = self.planner.stage(self.obstacle[rows], self.unknown[rows], entities, poses,
+                                  headings, explore, goal, use_goal)
+        self.field[rows] = np.asarray(plan.field)
+        goals = np.asarray(plan.goal)
+        has_goal = np.asarray(plan.has_goal)
+        for k, b in enumerate(rows):
+            s = self.slots[b]
+            self.goal[b] = goals[k]
+            s.goal_far = float(np.hypot(*(goals[k] - poses[k, :2]))) > float(
+                cfg.params.replan_radius)
+            s.needs_stage, s.stage_steps = False, 0
+            if not has_goal[k]:  # nothing to go to: wander, then look again
+                s.phase, s.todo = RECOVER, cfg.recovery_steps
+                s.recovery_turn = TURN_LEFT if s.rng.random() < 0.5 else TURN_RIGHT
+            if s.want_snapshot and s.snapshot is None:
+                s.snapshot = self._snapshot(b, k, entities, poses[k], headings[k], explore[k],
+                                            goal[k], use_goal[k])
+
+    def _perceive(self, rows: list[int]) -> None:
+        """The stage's frames of ``rows`` through the backends into the map and the GSSL."""
+        cfg = self.settings
+        mask = torch.zeros(self.B, dtype=torch.bool)
+        mask[rows] = True
+        frames, obs = self.buffer.take(mask)
+        index = torch.tensor(rows)
+        stage = RenderedStage(
+            depth=obs["depth"].float(), category=obs["category"].long(),
+            instance=obs["instance"].long(), rgb=frames.rgb, K=obs["K"].float(),
+            camera_pose=frames.cam_to_world.float(),
+            episode_seed=torch.tensor([self.slots[b].job.seed for b in rows], dtype=torch.int64),
+            stage_index=torch.tensor([self.slots[b].stage for b in rows], dtype=torch.int64))
+        prompts = [[CATEGORIES[c] for c in self.slots[b].main + self.slots[b].sub] for b in rows]
+        pred = self.geometry.predict(frames, stage)
+        detections = self.segmentation.detect(frames, prompts, stage)
+        sub = select_rows(self.perception, index)
+        sub, _ = stage_update(sub, frames, pred, detections, self.kinds[index],
+                              min_baseline=cfg.min_baseline, iou_threshold=cfg.iou_threshold,
+                              occupancy_stride=cfg.occupancy_stride, map_range=cfg.map_range)
+        if cfg.exploration_memory:
+            sub.gssl = G.mark_explored(sub.gssl, self._near(sub.gssl, rows))
+        sub.gssl, new_slot = G.prune(sub.gssl, sub.frames_seen, max_age=cfg.stage_max_frames)
+        for k, b in enumerate(rows):
+            s = self.slots[b]
+            if s.target >= 0:
+                s.target = int(new_slot[k, s.target])
+                if s.target < 0:
+                    s.mode = "explore"
+        write_rows(self.perception, index, sub)
+        for b in rows:
+            self.slots[b].stage += 1
+
+    def _near(self, gssl: G.GSSL, rows: list[int]) -> torch.Tensor:
+        """bool[E, N]: entities within ``explored_radius`` of their agent."""
+        xy = torch.from_numpy(np.asarray(self.sim.pose, np.float32)[rows, :2])
+        return (gssl.center[..., :2] - xy[:, None]).norm(dim=-1) <= self.settings.explored_radius
+
+    def _query(self, b: int, pose: np.ndarray) -> StageQuery:
+        s = self.slots[b]
+        world_pose = pose + np.r_[self._corner(b), 0.0]
+        return StageQuery(
+            episode_key=s.job.key, stage=s.stage, goal=self._goal_spec(s), pose=pose,
+            entities=entity_view(self.perception.gssl, b, self._corner(b)),
+            frontier=frontier_sectors(self.obstacle[b], self.unknown[b], pose,
+                                      np.asarray(DIRECTION_OFFSETS), self.cell),
+            gssl_json=gssl_json(self.perception.gssl, b, world_pose))
+
+    def _goal_spec(self, s: _Slot):
+        from perception.reasoning import GoalSpec
+        return GoalSpec(goal=s.job.episode.object_category, main=s.main, sub=s.sub)
+
+    def _snapshot(self, b, k, entities, pose, heading, explore, goal, use_goal) -> dict:
+        """The value layers of slot ``b``'s first decision, for the report's figure."""
+        one = jax.tree_util.tree_map(lambda x: x[k], entities)
+        plan = self.planner.layers(self.obstacle[b], self.unknown[b], one, pose, heading, explore,
+                                   goal, use_goal)
+        layers = {name: np.asarray(v) for name, v in plan.layers._asdict().items()}
+        return {**layers, "pose": pose.copy(), "goal": np.asarray(plan.goal),
+                "origin": np.zeros(2, np.float32), "cell_size": self.cell,
+                "title": f"{self.slots[b].job.key}: {self.slots[b].job.episode.object_category}"}
+
+    # ------------------------------------------------------------------ ends
+
+    def _finish(self, b: int, s: _Slot) -> EpisodeOutcome:
+        """The episode's record; the slot is freed."""
+        proto = self.settings.protocol
+        ep = s.job.episode
+        scene = self.scenes[s.job.scene_index]
+        key = (s.job.scene_index, ep.object_category)
+        if key not in self._goal_fields:
+            self._goal_fields[key] = goal_distance_field(scene, ep.object_category,
+                                                         proto.view_point_radius)
+        sim = jax.tree_util.tree_map(lambda a: np.asarray(a[b]), self.sim)
+        m = episode_metrics(self._goal_fields[key], sim.position, sim.called_stop,
+                            ep.geodesic_distance, sim.path_length, grid=scene.grid,
+                            success_distance=proto.success_distance)
+        record = {
+            "episode_id": ep.episode_id, "scene_id": ep.scene_id,
+            "object_category": ep.object_category,
+            "success": float(m.success), "spl": float(m.spl), "soft_spl": float(m.soft_spl),
+            "distance_to_goal": float(m.distance_to_goal), "num_steps": int(sim.num_steps),
+            "path_length": float(sim.path_length), "geodesic_distance": ep.geodesic_distance,
+            "collisions": int(sim.collisions),
+            "stop_reason": "stop" if bool(sim.called_stop) else "max_steps",
+            "stages": s.stage, "judge_attempts": s.judge_attempts, "error": None,
+            "fallbacks": s.fallbacks,
+        }
+        self.slots[b] = None
+        return EpisodeOutcome(s.job, record, np.stack(s.positions), s.snapshot)
+
+    # ------------------------------------------------------------------ frames
+
+    def _corner(self, b: int) -> np.ndarray:
+        return self.corner[self.slots[b].job.scene_index]
+
+    def _local(self, poses: np.ndarray) -> np.ndarray:
+        """Poses f32[B, 3] in each slot's map frame (free slots unchanged)."""
+        out = poses.copy()
+        for b, s in enumerate(self.slots):
+            if s is not None:
+                out[b, :2] -= self.corner[s.job.scene_index]
+        return out
+
+    def _camera(self) -> CameraView | None:
+        """The latest frames as the safety check's cameras, in the map frame; the floor mask
+        stands in for the segmentation model's (the renderer's floor class)."""
+        if not self.settings.semantic_reprojection:
+            return None
+        B = self.B
+        if self.obs is None:
+            h, w = self.camera.height, self.camera.width
+            eye = np.broadcast_to(np.eye(3, dtype=np.float32), (B, 3, 3))
+            return CameraView(eye, eye, np.zeros((B, 3), np.float32), np.ones((B, h, w), bool))
+        pose = self.obs.camera_pose  # [B, 4, 4] world from camera
+        R = np.transpose(pose[:, :3, :3], (0, 2, 1))  # world to camera
+        corner = np.zeros((B, 3), np.float32)
+        for b, s in enumerate(self.slots):
+            if s is not None:
+                corner[b, :2] = self._corner(b)
+        # p_cam = R (p_local + corner) - R c = R p_local + R (corner - c)
+        t = np.einsum("bij,bj->bi", R, corner - pose[:, :3, 3])
+        return CameraView(self.obs.K, R, t.astype(np.float32), self.obs.category == category_id("floor"))
+
+    def _target_gap(self, b: int, s: _Slot, pose: np.ndarray) -> float:
+        g = self.perception.gssl
+        center = g.center[b, s.target].numpy().astype(np.float64)
+        center[:2] -= self._corner(b)
+        return box_distance(pose, center, g.size[b, s.target].numpy(), float(g.yaw[b, s.target]))

@@ -1,0 +1,74 @@
+"""What the agent needs to know beyond the planner's params: the protocol and the loop's knobs."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from eval.protocol import Protocol
+from mvpnav_jax import PlannerParams
+
+__all__ = ["AgentSettings"]
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSettings:
+    """The MVP-Nav loop's settings (``eval.config`` builds them from a config's sections).
+
+    Attributes:
+      protocol: the evaluation protocol (turn angle, step, step limit, camera height).
+      params: the planner's ``PlannerParams`` (its turn angle and step match the protocol's).
+      scan_turns: turns of the opening scan; 0 for one full turn at the protocol's angle.
+      stage_max_frames: frames per stage (the paper: at most about 30).
+      stage_max_steps: steps after which a stage ends (the paper: 30).
+      min_stage_steps: steps a stage lasts at least before entering ``replan_radius`` of g_mid
+        may end it.
+      judge_radius: metres from the target entity's box within which judge mode starts.
+      judge_max_turns: turns judge mode may take to face the target before it verifies anyway.
+      stuck_steps: steps without ``stuck_distance`` of progress after which recovery starts.
+      stuck_distance: metres.
+      recovery_steps: scripted steps of a recovery (a turn away, then forward).
+      planner_entities: entity rows exported to the planner.
+      gssl_capacity: entity slots of the GSSL.
+      explored_radius: entities within this distance of the agent at a stage's end are marked
+        explored (the exploration memory).
+      semantic_reprojection: the floor-mask safety check (ablation: off).
+      exploration_memory: explored entities are discounted (ablation: off).
+      occupancy_stride, min_baseline, iou_threshold, map_range:
+        ``perception.pipeline.stage_update``'s.
+      collision_radius: metres; a collision marks a disc this wide where the agent tried to go.
+      replan_every_step: perception, reasoning and the global plan at every step, as the peers'
+        loops recompute (the reference of ``mvpnav bench eval``), instead of once per stage.
+    """
+
+    protocol: Protocol = Protocol()
+    params: PlannerParams = PlannerParams()
+    scan_turns: int = 0
+    stage_max_frames: int = 30
+    stage_max_steps: int = 30
+    min_stage_steps: int = 5
+    judge_radius: float = 0.9
+    judge_max_turns: int = 6
+    stuck_steps: int = 12
+    stuck_distance: float = 0.3
+    recovery_steps: int = 6
+    planner_entities: int = 32
+    gssl_capacity: int = 128
+    explored_radius: float = 1.5
+    semantic_reprojection: bool = True
+    exploration_memory: bool = True
+    occupancy_stride: int = 2
+    min_baseline: float = 0.3
+    iou_threshold: float = 0.15
+    map_range: float = 5.0
+    collision_radius: float = 0.1
+    replan_every_step: bool = False
+
+    @property
+    def turns_per_scan(self) -> int:
+        """Turns of the opening scan."""
+        return self.scan_turns or round(360.0 / self.protocol.turn_angle_deg)
+
+    @property
+    def turn_angle(self) -> float:
+        """Radians of one turn."""
+        return math.radians(self.protocol.turn_angle_deg)

@@ -1,0 +1,104 @@
+"""The MVP-Nav agent: its map reads, and its mode transitions on a real (procedural) house."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from eval.agent import AgentSettings, BatchAgent, EpisodeJob
+from eval.agent.batch_agent import JUDGE, NAVIGATE, SCAN
+from eval.agent.mapping import approach_point, box_distance, frontier_sectors
+from eval.episodes import sample_episodes
+from eval.scenes.procedural import generate_house
+from eval.scheduler import episode_seed
+from eval.sim import stack_scenes
+from perception.backends import make_backends
+from perception.reasoning import DIRECTION_OFFSETS, SimulatedJudge, make_reasoner
+
+
+def test_frontier_sectors_count_frontier_by_direction():
+    obstacle = np.zeros((40, 40), bool)
+    unknown = np.ones((40, 40), bool)
+    unknown[15:25, 15:25] = False  # a known square around the agent
+    unknown[15:25, 25:35] = False  # and a known strip to its +x side, ending at x = 1.75 m
+    pose = np.array([1.0, 1.0, 0.0])  # facing +x
+    mass = frontier_sectors(obstacle, unknown, pose, np.asarray(DIRECTION_OFFSETS), 0.05)
+    assert mass.shape == (3,)
+    # the far end of the strip lies ahead: "front" sees the most frontier
+    assert mass[1] > mass[0] and mass[1] > mass[2]
+    # nothing known: no frontier anywhere
+    assert frontier_sectors(obstacle, np.ones_like(unknown), pose,
+                            np.asarray(DIRECTION_OFFSETS), 0.05).sum() == 0
+
+
+def test_box_distance_and_approach_point():
+    center, size = np.array([2.0, 2.0]), np.array([1.0, 0.5])
+    assert box_distance(np.array([2.2, 2.1]), center, size, 0.0) == 0.0
+    assert box_distance(np.array([3.0, 2.0]), center, size, 0.0) == pytest.approx(0.5)
+    # turned by 90 degrees the long side runs along y
+    assert box_distance(np.array([2.0, 3.0]), center, size, math.pi / 2) == pytest.approx(0.5)
+    obstacle = np.zeros((80, 80), bool)
+    obstacle[30:50, 20:60] = True  # the box itself, and more
+    agent = np.array([0.5, 2.0])
+    point = approach_point(obstacle, agent, center, size, 0.0, 0.5, 0.05)
+    assert point is not None and not obstacle[int(point[1] / 0.05), int(point[0] / 0.05)]
+    assert box_distance(point, center, size, 0.0) <= 0.5 + 1e-6
+    assert point[0] < center[0]  # on the agent's side
+    assert approach_point(np.ones((80, 80), bool), agent, center, size, 0.0, 0.5, 0.05) is None
+
+
+@pytest.fixture(scope="module")
+def house():
+    scene = generate_house(0)
+    return scene, stack_scenes([scene])
+
+
+def _sofa_episode(scene):
+    episodes = sample_episodes(scene, 4, seed=0)
+    return next(e for e in episodes if e.object_category == "sofa")
+
+
+def _run(house, judge_accuracy, max_steps):
+    """One oracle-perception episode; returns the agent, the phases and modes it went through."""
+    scene, arrays = house
+    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
+    reasoner = make_reasoner("cooccurrence", judge=SimulatedJudge(accuracy=judge_accuracy))
+    agent = BatchAgent([scene], arrays, AgentSettings(), geometry, segmentation, reasoner, 1)
+    ep = _sofa_episode(scene)
+    key = f"{ep.scene_id}/{ep.episode_id}"
+    agent.start(0, EpisodeJob(key, ep, 0, episode_seed(0, key)))
+    seen, outcomes = [], []
+    for _ in range(max_steps):
+        s = agent.slots[0]
+        seen.append((s.phase, s.mode))
+        outcomes = agent.step()
+        if outcomes or (judge_accuracy == 0.0 and s.judge_attempts):
+            break
+    return agent, seen, outcomes
+
+
+def test_agent_scans_explores_finds_judges_and_stops(house):
+    agent, seen, outcomes = _run(house, judge_accuracy=1.0, max_steps=500)
+    phases = [p for p, _ in seen]
+    turns = AgentSettings().turns_per_scan
+    assert phases[:turns] == [SCAN] * turns and phases[turns] == NAVIGATE
+    assert (NAVIGATE, "find") in seen and JUDGE in phases
+    assert phases.index(JUDGE) > phases.index(NAVIGATE)
+    (outcome,) = outcomes
+    r = outcome.record
+    assert r["stop_reason"] == "stop" and r["success"] == 1.0 and r["judge_attempts"] >= 1
+    assert 0 < r["spl"] <= 1 and r["num_steps"] == len(seen)
+    assert outcome.trajectory.shape == (r["num_steps"] + 1, 2)
+    assert agent.slots[0] is None  # the slot is free for the next episode
+
+
+def test_rejected_target_is_suppressed_and_exploration_resumes(house):
+    # a judge that always errs rejects the true sofa: the entity is flagged, the mode is explore
+    agent, seen, outcomes = _run(house, judge_accuracy=0.0, max_steps=500)
+    assert not outcomes
+    s = agent.slots[0]
+    assert s.judge_attempts == 1 and s.mode == "explore" and s.target == -1
+    gssl = agent.perception.gssl
+    assert bool(gssl.suppressed[0].any())
+    suppressed = gssl.suppressed[0].nonzero().flatten()
+    assert (gssl.label[0, suppressed] == torch.tensor(s.main[0])).all()

@@ -1,0 +1,139 @@
+"""``mvpnav eval`` end to end: continuous batching, batch-size independence, resume after a kill,
+config errors, and a malformed scene among good ones."""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from eval import cli
+from eval.agent import BatchAgent
+from eval.config import load_config
+from eval.run_eval import run_eval
+
+from .conftest import PROCTHOR, procthor_available
+
+REPO = Path(__file__).resolve().parents[1]
+# a short run: two houses, episodes cut at 40 steps
+QUICK = ["run.num_scenes=2", "run.episodes=3", "protocol.max_steps=40", "agent.trajectory_samples=1",
+         "run.checkpoint_every=1"]
+METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "path_length",
+           "collisions", "stop_reason", "stages")
+
+
+def _by_key(records):
+    return {(r["scene_id"], r["episode_id"]): {k: r[k] for k in METRICS} for r in records}
+
+
+def _records(out: Path):
+    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def sequential(tmp_path_factory):
+    """The quick run one episode at a time."""
+    out = tmp_path_factory.mktemp("b1")
+    run_eval(load_config(None, QUICK + ["run.batch_size=1", f"run.out={out}"]), progress=False)
+    return out
+
+
+def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_path, monkeypatch):
+    starts = []
+    original = BatchAgent.start
+
+    def start(self, slot, job, snapshot=False):
+        starts.append((slot, job.key))
+        return original(self, slot, job, snapshot)
+
+    monkeypatch.setattr(BatchAgent, "start", start)
+    summary = run_eval(load_config(None, QUICK + ["run.batch_size=2", f"run.out={tmp_path}"]),
+                       progress=False)
+    # three episodes on two slots: a freed slot took the third
+    assert len(starts) == 3 and len({slot for slot, _ in starts}) == 2
+    assert _by_key(_records(tmp_path)) == _by_key(_records(sequential))
+    assert summary["num_episodes"] == 3
+    for name in ("summary.json", "report.md", "plots/per_category.png", "plots/trajectories.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert written["protocol"]["max_steps"] == 40 and written["config"]["run"]["batch_size"] == 2
+
+
+def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), "--batch-size", "2",
+               *QUICK]
+    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    records = out / "episodes.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if records.exists() and records.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = records.read_text().count("\n")
+    assert 1 <= done < 3
+    again = subprocess.run(command + ["--resume"], cwd=REPO, capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr[-2000:]
+    resumed = _records(out)
+    keys = [(r["scene_id"], r["episode_id"]) for r in resumed]
+    assert len(keys) == len(set(keys)) == 3  # nothing lost, nothing run twice
+    assert _by_key(resumed) == _by_key(_records(sequential))
+    # resuming a finished folder of another config is refused
+    other = subprocess.run(command + ["--resume", "protocol.max_steps=41"], cwd=REPO,
+                           capture_output=True, text=True, timeout=300)
+    assert other.returncode == 2 and "another run" in other.stderr
+
+
+@pytest.mark.parametrize("override, named", [
+    ("agent.no_such_key=1", "agent.no_such_key"),
+    ("agent.judge_radius=-1", "agent.judge_radius"),
+    ("run.batch_size=two", "run.batch_size"),
+])
+def test_config_errors_name_the_key(override, named, tmp_path, capsys):
+    assert cli.main(["eval", "--out", str(tmp_path), override]) == 2
+    err = capsys.readouterr().err
+    assert named in err and "error" in err
+    assert not (tmp_path / "episodes.jsonl").exists()
+
+
+def test_an_existing_run_is_not_overwritten(sequential, capsys):
+    assert cli.main(["eval", "--out", str(sequential), *QUICK]) == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not procthor_available(), reason="ProcTHOR houses not found")
+def test_a_malformed_scene_is_recorded_and_the_run_goes_on(tmp_path):
+    houses = tmp_path / "houses"
+    houses.mkdir()
+    shutil.copy(PROCTHOR / "dev" / "house_0.json", houses / "house_0.json")
+    (houses / "broken.json").write_text('{"rooms": [')
+    out = tmp_path / "out"
+    cfg = load_config(None, [f"run.scenes={houses}", f"run.asset_db={PROCTHOR / 'asset-database.json'}",
+                             "run.episodes=2", "protocol.max_steps=15", "run.batch_size=2",
+                             "agent.trajectory_samples=0", f"run.out={out}"])
+    summary = run_eval(cfg, progress=False)
+    assert summary["num_episodes"] == 2 and summary["num_errors"] == 1
+    (error,) = [r for r in _records(out) if r["error"]]
+    assert "broken.json" in error["error"] and error["stop_reason"] == "error"
+
+
+def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
+    from eval.bench_eval import run
+
+    cfg = load_config(None, ["run.num_scenes=1", "run.episodes=2", "protocol.max_steps=20",
+                             "run.batch_size=2"])
+    row = run(cfg, reference_episodes=1, out=tmp_path / "eval.json")
+    rates = row["episodes_per_hour"]
+    assert row["episodes"] == 2 and all(v > 0 for v in rates.values())
+    assert row["speedup_warm_vs_reference"] == pytest.approx(rates["batched_warm"] / rates["reference"])
+    assert json.loads((tmp_path / "eval.json").read_text())["batch_size"] == 2
+    assert "warm batched / reference" in capsys.readouterr().out
