@@ -77,7 +77,7 @@ agent:
   stage_max_frames: 30       # frames per stage (the paper: over ~50 risks out-of-memory)
   stage_max_steps: 30        # a new stage after this many steps (paper)
   min_stage_steps: 5         # steps before nearing g_mid may end a stage
-  judge_radius: 0.9          # metres from the target's box at which judge mode starts
+  judge_radius: 0.7          # metres from the target's seen surface at which judge mode starts
   judge_max_turns: 6         # turns judge mode may take to face the target
   stuck_steps: 12            # no stuck_distance of progress in this many steps: recovery
   stuck_distance: 0.3

@@ -41,6 +41,7 @@ from typing import Any, Sequence
 
 import yaml
 
+from eval.agent.settings import AgentSettings
 from eval.protocol import PRESETS, Protocol, protocol
 from mvpnav_jax import PlannerParams
 from perception.backends import (GEOMETRY_BACKENDS, SEGMENTATION_BACKENDS,
@@ -177,44 +178,24 @@ class ReasoningConfig:
     chat: ChatConfig = dataclasses.field(default_factory=ChatConfig)
 
 
-@dataclasses.dataclass(frozen=True)
-class AgentConfig:
-    """The agent's stage logic and what it records (``eval.agent.AgentSettings`` documents each).
-
-    Attributes:
-      scan_turns: turns of the initial scan (0: one full turn at the protocol's turn angle).
-      stage_max_frames: frames kept per stage (the paper: more than about 50 risk out-of-memory).
-      stage_max_steps: steps after which a new stage starts.
-      min_stage_steps: steps a stage lasts at least before nearing g_mid may end it.
-      judge_radius: metres from the target's box at which judge mode starts.
-      judge_max_turns: turns judge mode may take to face the target.
-      stuck_steps, stuck_distance: no ``stuck_distance`` metres of progress in ``stuck_steps``
-        steps counts as stuck; recovery_steps: steps of the scripted recovery.
-      planner_entities: entity slots passed to the planner.
-      explored_radius: metres; entities this close at a stage's end are marked explored.
-      collision_radius: metres of the obstacle disc a collision marks in the agent's map.
-      semantic_reprojection, exploration_memory, llm_rating: the modules of the paper's ablation.
-      value_map_snapshots: value-map snapshots kept per run for the report (0: none).
-      trajectory_samples: trajectories kept per run for the report (0: none).
-    """
-
-    scan_turns: int = 0
-    stage_max_frames: int = 30
-    stage_max_steps: int = 30
-    min_stage_steps: int = 5
-    judge_radius: float = 0.9
-    judge_max_turns: int = 6
-    stuck_steps: int = 12
-    stuck_distance: float = 0.3
-    recovery_steps: int = 6
-    planner_entities: int = 32
-    explored_radius: float = 1.5
-    collision_radius: float = 0.1
-    semantic_reprojection: bool = True
-    exploration_memory: bool = True
-    llm_rating: bool = True
-    value_map_snapshots: int = 4
-    trajectory_samples: int = 12
+_AGENT_TYPES = typing.get_type_hints(AgentSettings)
+# AgentSettings fields set elsewhere: by the protocol and planner sections, by the perception
+# section, and by the benchmark's reference loop
+_NOT_AGENT = ("protocol", "params", "replan_every_step", "gssl_capacity", "occupancy_stride",
+              "min_baseline", "iou_threshold", "map_range")
+AgentConfig = dataclasses.make_dataclass(
+    "AgentConfig",
+    [(f.name, _AGENT_TYPES[f.name], dataclasses.field(default=f.default))
+     for f in dataclasses.fields(AgentSettings) if f.name not in _NOT_AGENT]
+    + [("llm_rating", bool, dataclasses.field(default=True)),
+       ("value_map_snapshots", int, dataclasses.field(default=4)),
+       ("trajectory_samples", int, dataclasses.field(default=12))],
+    frozen=True, namespace={
+        "__module__": __name__,
+        "__doc__": "The agent's stage logic (the fields of ``eval.agent.AgentSettings`` that "
+                   "document them), ``llm_rating`` (off: the paper's w/o LLM rating ablation, "
+                   "uniform scores), and what a run keeps for its report: ``value_map_snapshots`` "
+                   "value maps and ``trajectory_samples`` trajectories."})
 
 
 @dataclasses.dataclass(frozen=True)

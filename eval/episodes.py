@@ -42,6 +42,7 @@ __all__ = [
 ]
 
 _solve = jax.jit(eikonal_solve, static_argnames=("max_iters",))
+_SHAPE_STEP = 64
 _MAX_ITERS = 256  # iterations are four sweeps each; houses converge in far fewer
 
 
@@ -158,8 +159,11 @@ def view_points(scene: Scene, category: str, radius: float = 1.0) -> np.ndarray:
 def _point_mask(grid, points: np.ndarray) -> np.ndarray:
     """bool[H, W]: the cells containing ``points`` f32[V, 2] (all inside the grid)."""
     mask = np.zeros(grid.shape, bool)
-    rc = np.asarray(grid.world_to_cell(points)).reshape(-1, 2)
-    mask[rc[:, 0], rc[:, 1]] = True
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    # GridSpec.world_to_cell's rule, in numpy (JAX would compile for every number of points)
+    i = np.floor((points[:, 1] - grid.origin[1]) / grid.cell_size).astype(int)
+    j = np.floor((points[:, 0] - grid.origin[0]) / grid.cell_size).astype(int)
+    mask[i, j] = True
     return mask
 
 
@@ -177,13 +181,18 @@ def geodesic_distance(traversable: np.ndarray, sources: np.ndarray, cell_size: f
     Raises:
       RuntimeError: the solver did not converge (it would return an over-estimate).
     """
+    traversable, sources = np.asarray(traversable, bool), np.asarray(sources, bool)
+    H, W = traversable.shape
+    # padded with blocked cells to a multiple of _SHAPE_STEP: houses of many sizes share a few
+    # compiled solvers, and blocked cells change no distance
+    pad = ((0, -H % _SHAPE_STEP), (0, -W % _SHAPE_STEP))
     with jax.default_device(jax.devices("cpu")[0]):
-        res = _solve(np.asarray(traversable, bool), np.asarray(sources, bool),
-                     np.float32(cell_size), max_iters=_MAX_ITERS)
+        res = _solve(np.pad(traversable, pad), np.pad(sources, pad), np.float32(cell_size),
+                     max_iters=_MAX_ITERS)
     if not float(res.residual) <= 1e-5:
         raise RuntimeError(f"eikonal: no convergence in {int(res.iterations)} iterations "
                            f"(residual {float(res.residual):.3g})")
-    return np.asarray(res.distance)
+    return np.asarray(res.distance)[:H, :W]
 
 
 def goal_distance_field(scene: Scene, category: str, radius: float = 1.0) -> np.ndarray:

@@ -28,6 +28,7 @@ Legend: ``B`` episodes; ``C`` goal fields; ``H, W`` map rows and columns; ``T`` 
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple, Sequence
 
 import jax
@@ -40,6 +41,7 @@ __all__ = [
     "SUCCESS_DISTANCE",
     "EpisodeMetrics",
     "distance_to_goal",
+    "distance_to_goal_host",
     "field_at",
     "path_length",
     "success",
@@ -82,6 +84,15 @@ def distance_to_goal(field: jnp.ndarray, xy: jnp.ndarray, grid: GridSpec) -> jnp
     """``f32[...]``: DistanceToGoal, the goal ``field`` f32[H, W] in the cells containing ``xy``
     f32[..., 2] (world metres); +inf off the grid. ``grid`` is static."""
     return field_at(jnp.asarray(field)[None], 0, xy, grid.origin, grid.cell_size)
+
+
+def distance_to_goal_host(field: np.ndarray, xy, grid: GridSpec) -> float:
+    """:func:`distance_to_goal` of one position in numpy: no compilation per field shape, for
+    host loops over houses of many sizes."""
+    i = int(np.floor((float(xy[1]) - grid.origin[1]) / grid.cell_size))
+    j = int(np.floor((float(xy[0]) - grid.origin[0]) / grid.cell_size))
+    H, W = field.shape
+    return float(field[i, j]) if 0 <= i < H and 0 <= j < W else math.inf
 
 
 def path_length(trajectory: jnp.ndarray, valid: jnp.ndarray | None = None) -> jnp.ndarray:

@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 
 __all__ = ["OBSTACLE_BAND", "FLOOR_TOL", "NUDGE", "MIN_HITS", "OccupancyMap", "empty", "update",
-           "update_from_depth", "inflate", "planner_inputs"]
+           "update_from_depth", "inflate", "occupied_cells", "planner_inputs"]
 
 # (MAX_CLIMB, agent height + margin), metres. The margin is for safety: it also blocks objects
 # starting just above the agent (a ProcTHOR cabinet at 0.89 m), which the scenes' rasters do not.
@@ -358,6 +358,13 @@ def inflate(obstacle: torch.Tensor, agent_radius: float, cell_size: float) -> to
     return hits[:, 0] > 0.5
 
 
+def occupied_cells(state: OccupancyMap, min_hits: int = MIN_HITS,
+                   floor_ratio: float = FLOOR_RATIO) -> torch.Tensor:
+    """bool[B, H, W]: the obstacle cells before inflation (``planner_inputs`` explains the
+    thresholds)."""
+    return (state.obstacle >= min_hits) & (state.obstacle > floor_ratio * state.floor)
+
+
 def planner_inputs(state: OccupancyMap, agent_radius: float = 0.18, min_hits: int = MIN_HITS,
                    min_floor_hits: int = 1, floor_ratio: float = FLOOR_RATIO
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -376,6 +383,6 @@ def planner_inputs(state: OccupancyMap, agent_radius: float = 0.18, min_hits: in
       (obstacle, unknown, floor), bool[B, H, W] each: obstacle cells inflated by ``agent_radius``;
       cells never explored; free-floor cells that are not (uninflated) obstacles.
     """
-    occupied = (state.obstacle >= min_hits) & (state.obstacle > floor_ratio * state.floor)
+    occupied = occupied_cells(state, min_hits, floor_ratio)
     floor = (state.floor >= min_floor_hits) & ~occupied
     return inflate(occupied, agent_radius, state.cell_size), ~state.explored, floor

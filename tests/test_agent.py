@@ -7,7 +7,7 @@ import torch
 
 from eval.agent import AgentSettings, BatchAgent, EpisodeJob
 from eval.agent.batch_agent import JUDGE, NAVIGATE, SCAN
-from eval.agent.mapping import approach_point, box_distance, frontier_sectors
+from eval.agent.mapping import approach_point, box_distance, frontier_sectors, target_gap
 from eval.episodes import sample_episodes
 from eval.scenes.procedural import generate_house
 from eval.scheduler import episode_seed
@@ -40,11 +40,22 @@ def test_box_distance_and_approach_point():
     obstacle = np.zeros((80, 80), bool)
     obstacle[30:50, 20:60] = True  # the box itself, and more
     agent = np.array([0.5, 2.0])
-    point = approach_point(obstacle, agent, center, size, 0.0, 0.5, 0.05)
+    nothing_seen = np.zeros_like(obstacle)
+    point = approach_point(obstacle, nothing_seen, agent, center, size, 0.0, 0.5, 0.05)
     assert point is not None and not obstacle[int(point[1] / 0.05), int(point[0] / 0.05)]
     assert box_distance(point, center, size, 0.0) <= 0.5 + 1e-6
     assert point[0] < center[0]  # on the agent's side
-    assert approach_point(np.ones((80, 80), bool), agent, center, size, 0.0, 0.5, 0.05) is None
+    assert approach_point(np.ones((80, 80), bool), nothing_seen, agent, center, size, 0.0, 0.5,
+                          0.05) is None
+    # a box that overhangs what was seen: only its seen surface (cells x in [2.0, 2.5)) counts
+    seen = np.zeros_like(obstacle)
+    seen[36:44, 40:50] = True
+    assert target_gap(seen, agent, center, size, 0.0, 0.05) == pytest.approx(1.525, abs=0.03)
+    assert target_gap(nothing_seen, agent, center, size, 0.0, 0.05) == pytest.approx(1.0)
+    inflated = np.zeros_like(obstacle)
+    inflated[32:48, 36:54] = True  # the seen surface grown by the agent's radius
+    point = approach_point(inflated, seen, agent, center, size, 0.0, 0.5, 0.05)
+    assert point is not None and 1.45 <= point[0] < 1.8
 
 
 @pytest.fixture(scope="module")

@@ -151,3 +151,13 @@ def test_aggregate():
     empty = M.EpisodeMetrics(*(np.zeros(0),) * 4)
     with pytest.raises(ValueError, match="B > 0"):
         M.aggregate(empty, [])
+
+
+def test_host_distance_to_goal_reads_the_same_cell_as_the_jax_one():
+    from eval.metrics import distance_to_goal, distance_to_goal_host
+
+    grid = GridSpec((7, 9), 0.5, (-1.0, 2.0))
+    field = np.arange(63, dtype=np.float32).reshape(7, 9)
+    rng = np.random.default_rng(0)
+    for xy in rng.uniform([-2.0, 1.0], [4.0, 6.5], size=(40, 2)).astype(np.float32):
+        assert distance_to_goal_host(field, xy, grid) == float(distance_to_goal(field, xy, grid))

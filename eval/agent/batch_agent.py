@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from eval.episodes import Episode, goal_distance_field
-from eval.metrics import episode_metrics
+from eval.metrics import distance_to_goal_host, metrics_from_distance
 from eval.scenes import Scene
 from eval.scenes.vocabulary import CATEGORIES, category_id
 from eval.sim import CameraConfig, SceneArrays, SimConfig, SimState, render_batch, reset, step
@@ -46,7 +46,7 @@ from perception.reasoning import (DIRECTION_OFFSETS, DIRECTIONS, JudgeRequest, R
 from perception.gssl_json import gssl_json
 from perception.stage import StageBuffer
 
-from .mapping import approach_point, box_distance, entity_view, frontier_sectors, wrap
+from .mapping import approach_point, entity_view, frontier_sectors, target_gap, wrap
 from .planning import Planner
 from .settings import AgentSettings
 
@@ -140,7 +140,8 @@ class BatchAgent:
         self.buffer = StageBuffer(settings.protocol.camera_height, batch_size=B,
                                   capacity=settings.stage_max_frames)
         self.kinds = torch.full((B, len(CATEGORIES)), G.NODE, dtype=torch.long)
-        self.obstacle = np.zeros((B, H, W), bool)
+        self.obstacle = np.zeros((B, H, W), bool)  # inflated, with collisions: the planner's
+        self.occupied = np.zeros((B, H, W), bool)  # seen obstacle cells, not inflated
         self.unknown = np.ones((B, H, W), bool)
         self.collision = np.zeros((B, H, W), bool)
         # host arrays: uncommitted inputs let the planner place them on any of the host devices
@@ -182,6 +183,7 @@ class BatchAgent:
         self.buffer.reset(torch.arange(self.B) == slot)
         self.kinds[slot] = G.goal_kinds([spec.main], [spec.sub])[0]
         self.obstacle[slot], self.unknown[slot], self.collision[slot] = False, True, False
+        self.occupied[slot] = False
         self.goal[slot] = 0.0
 
     # ------------------------------------------------------------------ the loop
@@ -353,6 +355,7 @@ class BatchAgent:
         sub = select_rows(self.perception, index)
         obstacle, unknown, _ = occupancy.planner_inputs(sub.occupancy, cfg.protocol.agent_radius)
         obstacle = obstacle.numpy() | self.collision[rows]
+        self.occupied[rows] = occupancy.occupied_cells(sub.occupancy).numpy()
         self.obstacle[rows], self.unknown[rows] = obstacle, unknown.numpy()
         poses = self._local(np.asarray(self.sim.pose, np.float32))[rows]
         decisions = self.reasoner.decide([self._query(b, poses[k]) for k, b in enumerate(rows)])
@@ -374,7 +377,8 @@ class BatchAgent:
             if s.mode == "find":
                 center = view.center[d.target]
                 headings[k] = math.atan2(center[1] - poses[k, 1], center[0] - poses[k, 0])
-                point = approach_point(self.obstacle[b], poses[k], center, view.size[d.target],
+                point = approach_point(self.obstacle[b], self.occupied[b], poses[k], center,
+                                       view.size[d.target],
                                        float(self.perception.gssl.yaw[b, s.target]),
                                        0.7 * cfg.judge_radius, self.cell)
                 if point is not None:
@@ -385,11 +389,10 @@ class BatchAgent:
             s.decisions += 1
         self.perception.gssl = G.set_scores(self.perception.gssl, scores, scored)
         entities = G.to_entities(select_rows(self.perception, index).gssl, cfg.planner_entities)
-        plan = self.planner.stage(self.obstacle[rows], self.unknown[rows], entities, poses,
-                                  headings, explore, goal, use_goal)
-        self.field[rows] = np.asarray(plan.field)
-        goals = np.asarray(plan.goal)
-        has_goal = np.asarray(plan.has_goal)
+        goals, has_goal, fields = self.planner.stage(self.obstacle[rows], self.unknown[rows],
+                                                     entities, poses, headings, explore, goal,
+                                                     use_goal)
+        self.field[rows] = fields
         for k, b in enumerate(rows):
             s = self.slots[b]
             self.goal[b] = goals[k]
@@ -477,9 +480,9 @@ class BatchAgent:
             self._goal_fields[key] = goal_distance_field(scene, ep.object_category,
                                                          proto.view_point_radius)
         sim = jax.tree_util.tree_map(lambda a: np.asarray(a[b]), self.sim)
-        m = episode_metrics(self._goal_fields[key], sim.position, sim.called_stop,
-                            ep.geodesic_distance, sim.path_length, grid=scene.grid,
-                            success_distance=proto.success_distance)
+        d = distance_to_goal_host(self._goal_fields[key], sim.position, scene.grid)
+        m = metrics_from_distance(np.float32(d), sim.called_stop, ep.geodesic_distance,
+                                  sim.path_length, proto.success_distance)
         record = {
             "episode_id": ep.episode_id, "scene_id": ep.scene_id,
             "object_category": ep.object_category,
@@ -531,4 +534,5 @@ class BatchAgent:
         g = self.perception.gssl
         center = g.center[b, s.target].numpy().astype(np.float64)
         center[:2] -= self._corner(b)
-        return box_distance(pose, center, g.size[b, s.target].numpy(), float(g.yaw[b, s.target]))
+        return target_gap(self.occupied[b], pose, center, g.size[b, s.target].numpy(),
+                          float(g.yaw[b, s.target]), self.cell)

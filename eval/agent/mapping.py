@@ -8,12 +8,13 @@ Coordinates are the map frame (``eval.agent.planning``); ``H, W`` the map.
 from __future__ import annotations
 
 import numpy as np
-import torch
+from scipy import ndimage
 
 from perception import gssl as G
 from perception.reasoning import EntityView
 
-__all__ = ["entity_view", "frontier_sectors", "box_distance", "approach_point", "wrap"]
+__all__ = ["entity_view", "frontier_sectors", "box_distance", "target_surface", "target_gap",
+           "approach_point", "wrap"]
 
 
 def wrap(angle):
@@ -62,30 +63,65 @@ def box_distance(point: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: f
     return float(np.hypot(max(abs(along) - size[0] / 2, 0.0), max(abs(across) - size[1] / 2, 0.0)))
 
 
-def approach_point(obstacle: np.ndarray, pose: np.ndarray, center: np.ndarray, size: np.ndarray,
-                   yaw: float, reach: float, cell_size: float) -> np.ndarray | None:
-    """The free map cell within ``reach`` of the box footprint nearest to the agent, as its
-    centre (x, y); None when no free cell is that close."""
-    H, W = obstacle.shape
-    r = int(np.ceil((np.hypot(*size[:2]) / 2 + reach) / cell_size)) + 1
+def _window(shape, center, size, pad: float, cell_size: float):
+    """The map window (row and column slices) around a box footprint plus ``pad`` metres."""
+    H, W = shape
+    r = int(np.ceil((np.hypot(*size[:2]) / 2 + pad) / cell_size)) + 1
     ci, cj = int(center[1] / cell_size), int(center[0] / cell_size)
-    i0, i1, j0, j1 = max(ci - r, 0), min(ci + r + 1, H), max(cj - r, 0), min(cj + r + 1, W)
-    if i0 >= i1 or j0 >= j1:
-        return None
-    ii, jj = np.mgrid[i0:i1, j0:j1]
+    return slice(max(ci - r, 0), min(ci + r + 1, H)), slice(max(cj - r, 0), min(cj + r + 1, W))
+
+
+def _box_gap(rows: slice, cols: slice, center, size, yaw, cell_size: float):
+    """Metres from each window cell centre to the box footprint, and the centres' (x, y)."""
+    ii, jj = np.mgrid[rows, cols]
     x, y = (jj + 0.5) * cell_size, (ii + 0.5) * cell_size
     c, s = np.cos(yaw), np.sin(yaw)
     dx, dy = x - center[0], y - center[1]
     along, across = np.abs(c * dx + s * dy), np.abs(-s * dx + c * dy)
     gap = np.hypot(np.maximum(along - size[0] / 2, 0), np.maximum(across - size[1] / 2, 0))
-    ok = (gap <= reach) & ~obstacle[i0:i1, j0:j1]
+    return gap, x, y
+
+
+def target_surface(occupied: np.ndarray, center, size, yaw, cell_size: float,
+                   margin: float = 0.15) -> tuple[np.ndarray, np.ndarray] | None:
+    """(x f32[K], y f32[K]) of the occupied map cells within ``margin`` of an entity's box: the
+    surfaces the agent saw of it. A box fitted to a partial view can overhang the object; these
+    cells cannot. None when no occupied cell is that close."""
+    rows, cols = _window(occupied.shape, center, size, margin, cell_size)
+    if rows.start >= rows.stop or cols.start >= cols.stop:
+        return None
+    gap, x, y = _box_gap(rows, cols, center, size, yaw, cell_size)
+    hit = (gap <= margin) & occupied[rows, cols]
+    return (x[hit], y[hit]) if hit.any() else None
+
+
+def target_gap(occupied: np.ndarray, point: np.ndarray, center, size, yaw,
+               cell_size: float) -> float:
+    """Metres from ``point`` to the nearest seen surface of the entity (``target_surface``), or
+    to its box when none was seen."""
+    surface = target_surface(occupied, center, size, yaw, cell_size)
+    if surface is None:
+        return box_distance(point, center, size, yaw)
+    return float(np.min(np.hypot(surface[0] - point[0], surface[1] - point[1])))
+
+
+def approach_point(obstacle: np.ndarray, occupied: np.ndarray, pose: np.ndarray, center,
+                   size, yaw: float, reach: float, cell_size: float) -> np.ndarray | None:
+    """The free map cell within ``reach`` of the entity's seen surface (its box when none was
+    seen) nearest to the agent, as its centre (x, y); None when no free cell is that close."""
+    rows, cols = _window(obstacle.shape, center, size, reach + 0.2, cell_size)
+    if rows.start >= rows.stop or cols.start >= cols.stop:
+        return None
+    gap, x, y = _box_gap(rows, cols, center, size, yaw, cell_size)
+    surface = target_surface(occupied, center, size, yaw, cell_size)
+    if surface is not None:
+        on = np.zeros(gap.shape, bool)
+        on[((surface[1] / cell_size).astype(int) - rows.start),
+           ((surface[0] / cell_size).astype(int) - cols.start)] = True
+        gap = ndimage.distance_transform_edt(~on) * cell_size
+    ok = (gap <= reach) & ~obstacle[rows, cols]
     if not ok.any():
         return None
     dist = np.where(ok, np.hypot(x - pose[0], y - pose[1]), np.inf)
     k = np.unravel_index(np.argmin(dist), dist.shape)
     return np.array([x[k], y[k]], np.float32)
-
-
-def to_numpy(t: torch.Tensor) -> np.ndarray:
-    """A tensor as numpy (shared memory on CPU)."""
-    return t.detach().cpu().numpy()

@@ -2,24 +2,34 @@
 
 Every episode's map is the grid of its scene's raster with its corner at the origin: the planner
 works in map coordinates, ``local = world - corner``, so one static ``GridSpec`` serves every
-house of a batch. Stage plans (a global Eikonal solve each) run only for the episodes whose stage
-ended, padded to a bucket of 1, 2, 4, ... episodes (a few compiled sizes, no ``cond`` under
-``vmap``); steps run for the whole batch. Both go through ``mvpnav_jax.batched``, which maps
-episode by episode on CPU, so an episode's plan never depends on its batch neighbours.
+house of a batch. Steps run for the whole batch. Stage plans (a global Eikonal solve each) run
+only for the episodes whose stage ended, each on a crop of its map: the explored cells, the agent
+and the approach point with a margin, in sides rounded up to ``CROP_STEP`` cells (a few compiled
+shapes). Unknown cells have no value (their traversability is 0), so the crop holds the whole
+value map and its argmax; the field is +inf outside it. Episodes with the same crop shape are
+solved together, padded to a bucket of 1, 2, 4, ... under ``vmap`` (no ``cond`` there; on CPU,
+where ``batched`` maps, one at a time). Everything goes
+through ``mvpnav_jax.batched``, which maps episode by episode on CPU, and a crop depends on its
+own episode only, so an episode's plan never depends on its batch neighbours.
 
 Legend: ``B`` batch slots, ``E`` episodes planned together, ``H, W`` map, ``N`` entity rows,
 ``h, w`` image.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mvpnav_jax import (CameraView, Entities, GridSpec, PlannerParams, StagePlan, StepPlan, batched,
-                        plan_stage, plan_step)
+                        plan_stage, plan_step, resolve_strategy)
 
-__all__ = ["Planner", "bucket_size"]
+__all__ = ["Planner", "bucket_size", "crop_box", "CROP_STEP", "CROP_MARGIN"]
+
+CROP_STEP = 128  # crop sides are multiples of this (or the map's side)
+CROP_MARGIN = 1.0  # metres around the explored cells, the agent and the approach point
 
 
 def bucket_size(n: int, limit: int) -> int:
@@ -38,6 +48,25 @@ def _pad(tree, size: int):
         return x if extra == 0 else np.concatenate([x, np.repeat(x[-1:], extra, axis=0)])
 
     return jax.tree_util.tree_map(pad, tree)
+
+
+def crop_box(known: np.ndarray, points: np.ndarray, cell_size: float
+             ) -> tuple[int, int, int, int]:
+    """(i0, j0, h, w): the crop of a map around its ``known`` bool[H, W] cells and ``points``
+    f32[K, 2] (map frame), with ``CROP_MARGIN`` around them, sides rounded up to ``CROP_STEP``
+    (at most the map's) and shifted to lie inside the map."""
+    H, W = known.shape
+    m = int(np.ceil(CROP_MARGIN / cell_size))
+    rows, cols = np.nonzero(known.any(1))[0], np.nonzero(known.any(0))[0]
+    pi = (np.asarray(points)[:, 1] / cell_size).astype(int)
+    pj = (np.asarray(points)[:, 0] / cell_size).astype(int)
+    lo_i, hi_i = min([*rows[:1], *pi]) - m, max([*rows[-1:], *pi]) + m + 1
+    lo_j, hi_j = min([*cols[:1], *pj]) - m, max([*cols[-1:], *pj]) + m + 1
+    h = min(-(-(hi_i - lo_i) // CROP_STEP) * CROP_STEP, H)
+    w = min(-(-(hi_j - lo_j) // CROP_STEP) * CROP_STEP, W)
+    i0 = int(np.clip(lo_i - (h - (hi_i - lo_i)) // 2, 0, H - h))
+    j0 = int(np.clip(lo_j - (w - (hi_j - lo_j)) // 2, 0, W - w))
+    return i0, j0, h, w
 
 
 class Planner:
@@ -59,34 +88,78 @@ class Planner:
         self.floor_check = floor_check
         grid = self.grid
 
-        def stage_one(obstacle, unknown, entities, pose, heading, explore, goal, use_goal):
-            return plan_stage(obstacle, unknown, entities, pose, heading, params, grid, explore,
-                              goal, use_goal)
-
         def step_one(obstacle, field, goal, pose, camera):
             return plan_step(obstacle, field, goal, pose, params, grid, camera)
 
         def step_blind(obstacle, field, goal, pose):
             return plan_step(obstacle, field, goal, pose, params, grid)
 
-        self._stage = jax.jit(batched(stage_one, strategy))
+        self._params, self._strategy = params, strategy
+        self._vectorised = resolve_strategy(strategy) == "vmap"
+        self._stages: dict[tuple[int, int], object] = {}  # a jitted solver per crop shape
         self._step = jax.jit(batched(step_one if floor_check else step_blind, strategy))
         self._layers = jax.jit(lambda *a: plan_stage(*a[:5], params, grid, *a[5:],
                                                      return_layers=True))
 
+    def _stage_fn(self, shape: tuple[int, int]):
+        """The batched stage solver on crops of ``shape``."""
+        if shape not in self._stages:
+            grid, params = GridSpec(shape, self.grid.cell_size, (0.0, 0.0)), self._params
+
+            def stage_one(obstacle, unknown, entities, pose, heading, explore, goal, use_goal):
+                return plan_stage(obstacle, unknown, entities, pose, heading, params, grid,
+                                  explore, goal, use_goal)
+
+            self._stages[shape] = jax.jit(batched(stage_one, self._strategy))
+        return self._stages[shape]
+
     def stage(self, obstacle, unknown, entities: Entities, pose, heading, explore, goal,
-              use_goal) -> StagePlan:
+              use_goal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Stage plans of E episodes: obstacle, unknown bool[E, H, W]; entities [E, N]; pose
         f32[E, 3] (map frame); heading, explore f32[E]; goal f32[E, 2] and use_goal bool[E], the
-        find-mode approach points. Returns a ``StagePlan`` of [E, ...] arrays (no layers)."""
-        n = len(pose)
-        size = bucket_size(n, self.batch_size)
+        find-mode approach points.
+
+        Returns:
+          (g_mid f32[E, 2] map frame, has_goal bool[E], field f32[E, H, W], +inf off the crop).
+        """
+        obstacle, unknown = np.asarray(obstacle, bool), np.asarray(unknown, bool)
+        pose, goal = np.asarray(pose, np.float32), np.asarray(goal, np.float32)
+        heading, explore = np.asarray(heading, np.float32), np.asarray(explore, np.float32)
+        use_goal = np.asarray(use_goal, bool)
         entities = jax.tree_util.tree_map(np.asarray, entities)
-        args = _pad((obstacle, unknown, entities, np.asarray(pose, np.float32),
-                     np.asarray(heading, np.float32), np.asarray(explore, np.float32),
-                     np.asarray(goal, np.float32), np.asarray(use_goal, bool)), size)
-        plan = self._stage(*args)
-        return jax.tree_util.tree_map(lambda x: x[:n], plan)
+        n = len(pose)
+        c = self.grid.cell_size
+        boxes = [crop_box(~unknown[k], np.stack([pose[k, :2], goal[k]])[[True, use_goal[k]]], c)
+                 for k in range(n)]
+        out_goal = np.zeros((n, 2), np.float32)
+        out_has = np.zeros(n, bool)
+        out_field = np.full(obstacle.shape, np.inf, np.float32)
+        for shape in sorted({(h, w) for _, _, h, w in boxes}):
+            group = [k for k in range(n) if boxes[k][2:] == shape]
+            h, w = shape
+            crop = lambda a, k: a[k, boxes[k][0]:boxes[k][0] + h, boxes[k][1]:boxes[k][1] + w]  # noqa: E731
+            shift = np.array([[boxes[k][1] * c, boxes[k][0] * c] for k in group], np.float32)
+            ents = jax.tree_util.tree_map(lambda x: x[group], entities)
+            ents = dataclasses.replace(ents, center=ents.center - shift[:, None])
+            local_pose = pose[group].copy()
+            local_pose[:, :2] -= shift
+            args = (np.stack([crop(obstacle, k) for k in group]),
+                    np.stack([crop(unknown, k) for k in group]), ents, local_pose,
+                    heading[group], explore[group], goal[group] - shift, use_goal[group])
+            solve = self._stage_fn(shape)
+            if self._vectorised:
+                plan = solve(*_pad(args, bucket_size(len(group), self.batch_size)))
+            else:  # mapped: one at a time costs the same and compiles one size only
+                parts = [solve(*jax.tree_util.tree_map(lambda x: x[g:g + 1], args))
+                         for g in range(len(group))]
+                plan = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts)
+            goals, has, fields = (np.asarray(x)[:len(group)]
+                                  for x in (plan.goal, plan.has_goal, plan.field))
+            for g, k in enumerate(group):
+                i0, j0 = boxes[k][:2]
+                out_goal[k], out_has[k] = goals[g] + shift[g], has[g]
+                out_field[k, i0:i0 + h, j0:j0 + w] = fields[g]
+        return out_goal, out_has, out_field
 
     def layers(self, obstacle, unknown, entities: Entities, pose, heading, explore, goal,
                use_goal) -> StagePlan:

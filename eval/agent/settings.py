@@ -22,7 +22,8 @@ class AgentSettings:
       stage_max_steps: steps after which a stage ends (the paper: 30).
       min_stage_steps: steps a stage lasts at least before entering ``replan_radius`` of g_mid
         may end it.
-      judge_radius: metres from the target entity's box within which judge mode starts.
+      judge_radius: metres from the target entity's seen surface (its box when none was seen)
+        within which judge mode starts.
       judge_max_turns: turns judge mode may take to face the target before it verifies anyway.
       stuck_steps: steps without ``stuck_distance`` of progress after which recovery starts.
       stuck_distance: metres.
@@ -46,7 +47,7 @@ class AgentSettings:
     stage_max_frames: int = 30
     stage_max_steps: int = 30
     min_stage_steps: int = 5
-    judge_radius: float = 0.9
+    judge_radius: float = 0.7
     judge_max_turns: int = 6
     stuck_steps: int = 12
     stuck_distance: float = 0.3
