@@ -44,15 +44,15 @@ def settings_from_config(cfg: EvalConfig) -> AgentSettings:
 def make_reasoner_from_config(cfg: EvalConfig):
     """The reasoning backend: "uniform" when ``agent.llm_rating`` is off (the paper's ablation),
     else ``reasoning.backend``; judge mode simulated at ``reasoning.judge_accuracy``."""
-    from perception.reasoning import SimulatedJudge, make_reasoner
+    from perception.reasoning import SimulatedJudge, cooccurrence_reasoner, make_reasoner
 
     r = cfg.reasoning
     judge = SimulatedJudge(accuracy=1.0 if cfg.perception.oracle else r.judge_accuracy,
                            seed=cfg.run.seed)
     name = r.backend if cfg.agent.llm_rating else "uniform"
-    if name == "chat":
-        chat = dataclasses.asdict(r.chat)
-        return make_reasoner("chat", **chat)
+    if name == "chat":  # the prior answers (and judges, without images) when the server fails
+        return make_reasoner("chat", fallback=cooccurrence_reasoner(judge=judge),
+                             **dataclasses.asdict(r.chat))
     return make_reasoner(name, judge=judge)
 
 

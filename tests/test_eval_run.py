@@ -137,3 +137,67 @@ def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
     assert row["speedup_warm_vs_reference"] == pytest.approx(rates["batched_warm"] / rates["reference"])
     assert json.loads((tmp_path / "eval.json").read_text())["batch_size"] == 2
     assert "warm batched / reference" in capsys.readouterr().out
+
+
+def test_a_failing_chat_server_falls_back_to_the_prior_and_the_record_says_so(tmp_path):
+    import http.server
+    import threading
+
+    class Failing(http.server.BaseHTTPRequestHandler):
+        def do_POST(self):  # noqa: N802
+            self.send_response(500)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Failing)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/v1"
+        cfg = load_config(None, ["run.num_scenes=1", "run.episodes=1", "protocol.max_steps=15",
+                                 "agent.trajectory_samples=0", "reasoning.backend=chat",
+                                 f"reasoning.chat.base_url={url}", "reasoning.chat.retries=1",
+                                 f"run.out={tmp_path}"])
+        summary = run_eval(cfg, progress=False)
+    finally:
+        server.shutdown()
+    (record,) = _records(tmp_path)
+    assert record["fallbacks"] and all(f.startswith("chat") for f in record["fallbacks"])
+    assert summary["num_fallbacks"] >= 1
+
+
+def test_ablate_runs_each_switch_on_the_same_episodes_and_writes_the_table(tmp_path):
+    from eval.ablate import run_ablations
+
+    cfg = load_config(None, ["run.num_scenes=1", "run.episodes=1", "protocol.max_steps=15",
+                             "agent.trajectory_samples=0", f"run.out={tmp_path}"])
+    table = run_ablations(cfg, only=["no_llm_rating", "full"])
+    assert "w/o LLM rating" in table and "full MVP-Nav" in table
+    assert (tmp_path / "ablation.md").read_text().strip() == table.strip()
+    keys = [[(r["scene_id"], r["episode_id"]) for r in _records(tmp_path / name)]
+            for name in ("no_llm_rating", "full")]
+    assert keys[0] == keys[1] and len(keys[0]) == 1
+    summary = json.loads((tmp_path / "no_llm_rating" / "summary.json").read_text())
+    assert summary["config"]["agent"]["llm_rating"] is False
+    with pytest.raises(ValueError, match="unknown ablation"):
+        run_ablations(cfg, only=["no_such_thing"])
+
+
+def test_ctrl_c_checkpoints_and_leaves_a_resumable_folder(tmp_path):
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), *QUICK]
+    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    records = out / "episodes.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if records.exists() and records.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "--resume" in err
+    steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
+    assert steps and 1 <= max(steps) <= len(_records(out))  # checkpointed what was written
