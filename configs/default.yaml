@@ -79,6 +79,8 @@ agent:
   min_stage_steps: 5         # steps before nearing g_mid may end a stage
   judge_radius: 0.7          # metres from the target's seen surface at which judge mode starts
   judge_max_turns: 6         # turns judge mode may take to face the target
+  judge_stop_gap: 0.4        # then steps toward it while farther than this from its surface
+  judge_max_steps: 4         # (at most this many steps, while its own map is free ahead)
   stuck_steps: 12            # no stuck_distance of progress in this many steps: recovery
   stuck_distance: 0.3
   recovery_steps: 6

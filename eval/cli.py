@@ -139,6 +139,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     if args.command in ("eval", "ablate") or (args.command == "bench" and args.target == "eval"):
+        from mvpnav_jax import configure_host_devices
+
+        try:  # the agent's per-episode kernels then use every core
+            configure_host_devices()
+        except RuntimeError:  # called in a process that already uses JAX: its devices stay
+            pass
         cfg = _load_run_config(args)
         if args.command == "eval":
             from .run_eval import print_results, run_eval

@@ -65,8 +65,9 @@ def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_pa
 
 def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
     out = tmp_path / "run"
-    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), "--batch-size", "2",
-               *QUICK]
+    # one slot, four episodes: they finish seconds apart, so the kill lands between two
+    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), "--batch-size", "1",
+               *QUICK, "run.episodes=4"]
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     records = out / "episodes.jsonl"
@@ -79,14 +80,15 @@ def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done = records.read_text().count("\n")
-    assert 1 <= done < 3
+    assert 1 <= done < 4
     again = subprocess.run(command + ["--resume"], cwd=REPO, capture_output=True, text=True,
                            timeout=300)
     assert again.returncode == 0, again.stderr[-2000:]
     resumed = _records(out)
     keys = [(r["scene_id"], r["episode_id"]) for r in resumed]
-    assert len(keys) == len(set(keys)) == 3  # nothing lost, nothing run twice
-    assert _by_key(resumed) == _by_key(_records(sequential))
+    assert len(keys) == len(set(keys)) == 4  # nothing lost, nothing run twice
+    clean = _by_key(_records(sequential))  # the first three episodes of the same list
+    assert {k: v for k, v in _by_key(resumed).items() if k in clean} == clean
     # resuming a finished folder of another config is refused
     other = subprocess.run(command + ["--resume", "protocol.max_steps=41"], cwd=REPO,
                            capture_output=True, text=True, timeout=300)

@@ -35,8 +35,8 @@ from eval.episodes import Episode, goal_distance_field
 from eval.metrics import distance_to_goal_host, metrics_from_distance
 from eval.scenes import Scene
 from eval.scenes.vocabulary import CATEGORIES, category_id
-from eval.sim import CameraConfig, SceneArrays, SimConfig, SimState, render_batch, reset, step
-from mvpnav_jax import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView
+from eval.sim import CameraConfig, SceneArrays, SimState, render, reset, step
+from mvpnav_jax import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView, batched
 from perception import gssl as G
 from perception import occupancy
 from perception.backends import RenderedStage
@@ -93,6 +93,7 @@ class _Slot:
     target: int = -1  # GSSL slot of the find-mode target
     goal_far: bool = True  # g_mid was beyond replan_radius when planned
     judge_turns: int = 0
+    judge_steps: int = 0
     judge_attempts: int = 0
     stuck_from: np.ndarray | None = None
     stuck_count: int = 0
@@ -133,8 +134,10 @@ class BatchAgent:
                                floor_check=settings.semantic_reprojection)
         self.corner = np.array(arrays.origin, np.float32)  # [S, 2] each scene's map corner
         self.slots: list[_Slot | None] = [None] * B
-        self.sim = jax.vmap(reset)(jnp.zeros(B, jnp.int32), jnp.zeros((B, 2)), jnp.zeros(B))
-        self.sim = dataclasses.replace(self.sim, done=jnp.ones(B, bool))
+        # host arrays, as the maps: each step's inputs are uncommitted, so the simulator and the
+        # renderer may run on several host devices
+        sim = jax.vmap(reset)(jnp.zeros(B, jnp.int32), jnp.zeros((B, 2)), jnp.zeros(B))
+        self.sim = jax.tree_util.tree_map(np.array, dataclasses.replace(sim, done=jnp.ones(B, bool)))
         self.perception = init(B, self.shape, np.zeros((B, 2), np.float32), self.cell,
                                capacity=settings.gssl_capacity)
         self.buffer = StageBuffer(settings.protocol.camera_height, batch_size=B,
@@ -151,11 +154,13 @@ class BatchAgent:
         self._goal_fields: dict[tuple[int, str], np.ndarray] = {}
         arrays_, cam, cfg = arrays, self.camera, self.sim_config
 
-        def advance(state: SimState, actions):
-            state = jax.vmap(lambda s, a: step(arrays_, s, a, cfg))(state, actions)
-            return state, render_batch(arrays_, state.scene, state.pose, cam)
+        def advance(state: SimState, action):
+            state = step(arrays_, state, action, cfg)
+            return state, render(arrays_, state.scene, state.pose, cam)
 
-        self._advance = jax.jit(advance)
+        # episode by episode on each host device (mvpnav_jax.batched): rendering, most of a
+        # step's time, then uses every core
+        self._advance = jax.jit(batched(advance))
 
     # ------------------------------------------------------------------ slots
 
@@ -177,7 +182,8 @@ class BatchAgent:
         ep = job.episode
         fresh = reset(jnp.int32(job.scene_index), jnp.asarray(ep.start_position, jnp.float32),
                       jnp.float32(ep.start_yaw))
-        self.sim = jax.tree_util.tree_map(lambda a, v: a.at[slot].set(v), self.sim, fresh)
+        for field in dataclasses.fields(self.sim):
+            getattr(self.sim, field.name)[slot] = np.asarray(getattr(fresh, field.name))
         rows = torch.tensor([slot])
         reset_rows(self.perception, rows, torch.as_tensor(self.corner[job.scene_index][None]))
         self.buffer.reset(torch.arange(self.B) == slot)
@@ -212,7 +218,8 @@ class BatchAgent:
         for b, s in enumerate(self.slots):
             if s is not None:
                 actions[b] = self._action(b, s, local[b], plan_action[b] if plan else STOP)
-        self.sim, obs = self._advance(self.sim, jnp.asarray(actions))
+        sim, obs = self._advance(self.sim, actions)
+        self.sim = jax.tree_util.tree_map(np.array, sim)
         self.obs = jax.tree_util.tree_map(np.array, obs)  # writable copies, for torch
         return self._after_step(actions)
 
@@ -231,7 +238,7 @@ class BatchAgent:
             return MOVE_FORWARD if s.todo < 2 else s.recovery_turn
         if s.phase == NAVIGATE and s.mode == "find" and s.target >= 0:
             if self._target_gap(b, s, pose) <= cfg.judge_radius:
-                s.phase, s.judge_turns = JUDGE, 0
+                s.phase, s.judge_turns, s.judge_steps = JUDGE, 0, 0
         if s.phase == JUDGE:
             return self._judge(b, s, pose)
         if planned == STOP:  # g_mid reached: the next stage plans anew; look around meanwhile
@@ -246,9 +253,16 @@ class BatchAgent:
             return TURN_LEFT
         center = self.perception.gssl.center[b, s.target].numpy()[:2] - self._corner(b)
         err = float(wrap(math.atan2(center[1] - pose[1], center[0] - pose[0]) - pose[2]))
-        if abs(err) > self.settings.turn_angle / 2 and s.judge_turns < self.settings.judge_max_turns:
+        cfg = self.settings
+        if abs(err) > cfg.turn_angle / 2 and s.judge_turns < cfg.judge_max_turns:
             s.judge_turns += 1
             return TURN_LEFT if err > 0 else TURN_RIGHT
+        # the last steps toward it while the agent's own map is free ahead: a stop at the edge of
+        # judge_radius can fall outside the goal's view points
+        if (s.judge_steps < cfg.judge_max_steps and self._target_gap(b, s, pose) > cfg.judge_stop_gap
+                and self._clear_ahead(b, pose)):
+            s.judge_steps += 1
+            return MOVE_FORWARD
         verdict = self.reasoner.verify(JudgeRequest(
             episode_key=s.job.key, attempt=s.judge_attempts, goal=self._goal_spec(s),
             label=int(self.perception.gssl.label[b, s.target]), evidence=self._evidence(b, s),
@@ -263,6 +277,16 @@ class BatchAgent:
         self.perception.gssl = G.suppress(self.perception.gssl, rows)
         s.phase, s.mode, s.target, s.needs_stage = NAVIGATE, "explore", -1, True
         return TURN_LEFT
+
+    def _clear_ahead(self, b: int, pose: np.ndarray) -> bool:
+        """Whether one forward step stays off the obstacles of the agent's map."""
+        step_ = self.settings.protocol.forward_step
+        t = np.linspace(0.0, step_, max(2, int(np.ceil(step_ / (0.5 * self.cell))) + 1))
+        xy = pose[:2] + t[:, None] * np.array([math.cos(pose[2]), math.sin(pose[2])])
+        i, j = (xy[:, 1] / self.cell).astype(int), (xy[:, 0] / self.cell).astype(int)
+        H, W = self.shape
+        inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+        return bool(inside.all() and not self.obstacle[b, i, j].any())
 
     def _evidence(self, b: int, s: _Slot) -> float:
         """SIMULATION STAND-IN for what a VLM sees in the judge frame: the fraction of its pixels

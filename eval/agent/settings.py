@@ -25,6 +25,9 @@ class AgentSettings:
       judge_radius: metres from the target entity's seen surface (its box when none was seen)
         within which judge mode starts.
       judge_max_turns: turns judge mode may take to face the target before it verifies anyway.
+      judge_stop_gap, judge_max_steps: facing the target, judge mode steps forward (at most
+        ``judge_max_steps`` times) while it is farther than ``judge_stop_gap`` metres from the
+        target's seen surface and the agent's map is free ahead, then verifies.
       stuck_steps: steps without ``stuck_distance`` of progress after which recovery starts.
       stuck_distance: metres.
       recovery_steps: scripted steps of a recovery (a turn away, then forward).
@@ -49,6 +52,8 @@ class AgentSettings:
     min_stage_steps: int = 5
     judge_radius: float = 0.7
     judge_max_turns: int = 6
+    judge_stop_gap: float = 0.4
+    judge_max_steps: int = 4
     stuck_steps: int = 12
     stuck_distance: float = 0.3
     recovery_steps: int = 6
