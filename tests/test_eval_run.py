@@ -188,7 +188,9 @@ def test_ablate_runs_each_switch_on_the_same_episodes_and_writes_the_table(tmp_p
 
 def test_ctrl_c_checkpoints_and_leaves_a_resumable_folder(tmp_path):
     out = tmp_path / "run"
-    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), *QUICK]
+    # one slot, four episodes, as in the kill test: the signal lands between two episodes
+    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), "--batch-size", "1",
+               *QUICK, "run.episodes=4"]
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
     records = out / "episodes.jsonl"

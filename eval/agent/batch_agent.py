@@ -41,7 +41,7 @@ from perception import gssl as G
 from perception import occupancy
 from perception.backends import RenderedStage
 from perception.pipeline import init, reset_rows, select_rows, stage_update, write_rows
-from perception.reasoning import (DIRECTION_OFFSETS, DIRECTIONS, JudgeRequest, Reasoner,
+from perception.reasoning import (DIRECTION_OFFSETS, DIRECTIONS, GoalSpec, JudgeRequest, Reasoner,
                                   StageQuery)
 from perception.gssl_json import gssl_json
 from perception.stage import StageBuffer
@@ -478,8 +478,7 @@ class BatchAgent:
                                       np.asarray(DIRECTION_OFFSETS), self.cell),
             gssl_json=gssl_json(self.perception.gssl, b, world_pose))
 
-    def _goal_spec(self, s: _Slot):
-        from perception.reasoning import GoalSpec
+    def _goal_spec(self, s: _Slot) -> GoalSpec:
         return GoalSpec(goal=s.job.episode.object_category, main=s.main, sub=s.sub)
 
     def _snapshot(self, b, k, entities, pose, heading, explore, goal, use_goal) -> dict:
