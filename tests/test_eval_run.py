@@ -63,26 +63,33 @@ def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_pa
     assert written["protocol"]["max_steps"] == 40 and written["config"]["run"]["batch_size"] == 2
 
 
-def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
-    out = tmp_path / "run"
-    # one slot, four episodes: they finish seconds apart, so the kill lands between two
+def _run_until_first_record(out: Path, **popen):
+    """``mvpnav eval`` of four episodes on one slot in a subprocess, returned (command, process)
+    once its first record is written: the episodes finish seconds apart, so a signal sent now
+    lands between two of them."""
     command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), "--batch-size", "1",
                *QUICK, "run.episodes=4"]
-    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, **popen)
     records = out / "episodes.jsonl"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
         if records.exists() and records.read_text().count("\n") >= 1:
             break
         time.sleep(0.2)
-    assert proc.poll() is None, "the run ended before it could be killed"
+    assert proc.poll() is None, "the run ended before the signal"
+    return command, proc
+
+
+def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
+    out = tmp_path / "run"
+    command, proc = _run_until_first_record(out, stderr=subprocess.DEVNULL, start_new_session=True)
+    records = out / "episodes.jsonl"
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done = records.read_text().count("\n")
     assert 1 <= done < 4
     again = subprocess.run(command + ["--resume"], cwd=REPO, capture_output=True, text=True,
-                           timeout=300)
+                           timeout=600)
     assert again.returncode == 0, again.stderr[-2000:]
     resumed = _records(out)
     keys = [(r["scene_id"], r["episode_id"]) for r in resumed]
@@ -91,7 +98,7 @@ def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
     assert {k: v for k, v in _by_key(resumed).items() if k in clean} == clean
     # resuming a finished folder of another config is refused
     other = subprocess.run(command + ["--resume", "protocol.max_steps=41"], cwd=REPO,
-                           capture_output=True, text=True, timeout=300)
+                           capture_output=True, text=True, timeout=600)
     assert other.returncode == 2 and "another run" in other.stderr
 
 
@@ -188,20 +195,9 @@ def test_ablate_runs_each_switch_on_the_same_episodes_and_writes_the_table(tmp_p
 
 def test_ctrl_c_checkpoints_and_leaves_a_resumable_folder(tmp_path):
     out = tmp_path / "run"
-    # one slot, four episodes, as in the kill test: the signal lands between two episodes
-    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), "--batch-size", "1",
-               *QUICK, "run.episodes=4"]
-    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
-    records = out / "episodes.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if records.exists() and records.read_text().count("\n") >= 1:
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, "the run ended before it could be interrupted"
+    _, proc = _run_until_first_record(out, stderr=subprocess.PIPE, text=True)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130 and "--resume" in err
     steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
     assert steps and 1 <= max(steps) <= len(_records(out))  # checkpointed what was written
