@@ -382,15 +382,16 @@ class BatchAgent:
         self.occupied[rows] = occupancy.occupied_cells(sub.occupancy).numpy()
         self.obstacle[rows], self.unknown[rows] = obstacle, unknown.numpy()
         poses = self._local(np.asarray(self.sim.pose, np.float32))[rows]
-        decisions = self.reasoner.decide([self._query(b, poses[k]) for k, b in enumerate(rows)])
+        views = [entity_view(self.perception.gssl, b, self._corner(b)) for b in rows]
+        decisions = self.reasoner.decide([self._query(b, poses[k], views[k])
+                                          for k, b in enumerate(rows)])
         headings, explore = np.zeros(len(rows), np.float32), np.zeros(len(rows), np.float32)
         goal = np.zeros((len(rows), 2), np.float32)
         use_goal = np.zeros(len(rows), bool)
         scores = torch.full(self.perception.gssl.score.shape, math.nan)
         scored = torch.zeros_like(scores, dtype=torch.bool)
         for k, (b, d) in enumerate(zip(rows, decisions)):
-            s = self.slots[b]
-            view = entity_view(self.perception.gssl, b, self._corner(b))
+            s, view = self.slots[b], views[k]
             if len(view.slot):
                 scores[b, view.slot] = torch.from_numpy(np.asarray(d.scores, np.float32))
                 scored[b, view.slot] = True
@@ -468,12 +469,14 @@ class BatchAgent:
         xy = torch.from_numpy(np.asarray(self.sim.pose, np.float32)[rows, :2])
         return (gssl.center[..., :2] - xy[:, None]).norm(dim=-1) <= self.settings.explored_radius
 
-    def _query(self, b: int, pose: np.ndarray) -> StageQuery:
+    def _query(self, b: int, pose: np.ndarray, view) -> StageQuery:
+        """The reasoning backend's question for slot ``b``: its goal, pose (map frame), confirmed
+        entities ``view``, frontier per explore direction and the GSSL JSON."""
         s = self.slots[b]
         world_pose = pose + np.r_[self._corner(b), 0.0]
         return StageQuery(
             episode_key=s.job.key, stage=s.stage, goal=self._goal_spec(s), pose=pose,
-            entities=entity_view(self.perception.gssl, b, self._corner(b)),
+            entities=view,
             frontier=frontier_sectors(self.obstacle[b], self.unknown[b], pose,
                                       np.asarray(DIRECTION_OFFSETS), self.cell),
             gssl_json=gssl_json(self.perception.gssl, b, world_pose))
