@@ -195,7 +195,11 @@ def test_ablate_runs_each_switch_on_the_same_episodes_and_writes_the_table(tmp_p
 
 def test_ctrl_c_checkpoints_and_leaves_a_resumable_folder(tmp_path):
     out = tmp_path / "run"
-    _, proc = _run_until_first_record(out, stderr=subprocess.PIPE, text=True)
+    # SIGINT handled as in a terminal, even where the test runs in a background job (which
+    # ignores it, and a child would inherit that)
+    _, proc = _run_until_first_record(
+        out, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130 and "--resume" in err
