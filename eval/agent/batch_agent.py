@@ -100,7 +100,6 @@ class _Slot:
     recovery_turn: int = TURN_LEFT
     fallbacks: list = dataclasses.field(default_factory=list)
     positions: list = dataclasses.field(default_factory=list)
-    decisions: int = 0
     rng: np.random.Generator | None = None
     snapshot: dict | None = None
     want_snapshot: bool = False
@@ -370,8 +369,6 @@ class BatchAgent:
     def _end_stages(self, rows: list[int]) -> None:
         """Perception, reasoning and a stage plan for the slots ``rows``."""
         cfg = self.settings
-        mask = torch.zeros(self.B, dtype=torch.bool)
-        mask[rows] = True
         have = self.buffer.count[rows] > 0
         index = torch.tensor(rows)
         if bool(have.any()):
@@ -411,7 +408,6 @@ class BatchAgent:
             else:
                 headings[k] = poses[k, 2] + DIRECTION_OFFSETS[DIRECTIONS.index(d.direction)]
                 explore[k] = 1.0
-            s.decisions += 1
         self.perception.gssl = G.set_scores(self.perception.gssl, scores, scored)
         entities = G.to_entities(select_rows(self.perception, index).gssl, cfg.planner_entities)
         goals, has_goal, fields = self.planner.stage(self.obstacle[rows], self.unknown[rows],
