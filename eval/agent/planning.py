@@ -2,7 +2,8 @@
 
 Every episode's map is the grid of its scene's raster with its corner at the origin: the planner
 works in map coordinates, ``local = world - corner``, so one static ``GridSpec`` serves every
-house of a batch. Steps run for the whole batch. Stage plans (a global Eikonal solve each) run
+house of a batch. Steps run for the whole batch, each on windows of its maps around its agent
+(all that ``plan_step`` reads). Stage plans (a global Eikonal solve each) run
 only for the episodes whose stage ended, each on a crop of its map: the explored cells, the agent
 and the approach point with a margin, in sides rounded up to ``CROP_STEP`` cells (a few compiled
 shapes). Unknown cells have no value (their traversability is 0), so the crop holds the whole
@@ -26,10 +27,16 @@ import numpy as np
 from mvpnav_jax import (CameraView, Entities, GridSpec, PlannerParams, StagePlan, StepPlan, batched,
                         plan_stage, plan_step, resolve_strategy)
 
-__all__ = ["Planner", "bucket_size", "crop_box", "CROP_STEP", "CROP_MARGIN"]
+__all__ = ["Planner", "bucket_size", "crop_box", "step_windows", "CROP_STEP", "CROP_MARGIN",
+           "STEP_WINDOW"]
 
 CROP_STEP = 128  # crop sides are multiples of this (or the map's side)
 CROP_MARGIN = 1.0  # metres around the explored cells, the agent and the approach point
+STEP_WINDOW = 40  # plan_step's window_cells: the half side of its local window
+# A step reads its maps within STEP_WINDOW cells of the agent's cell (the local window, and the
+# descent of the global field up to where it leaves that window); two more cells absorb the
+# rounding of the agent's cell in the window's frame.
+_STEP_HALF = STEP_WINDOW + 2
 
 
 def bucket_size(n: int, limit: int) -> int:
@@ -69,6 +76,35 @@ def crop_box(known: np.ndarray, points: np.ndarray, cell_size: float
     return i0, j0, h, w
 
 
+def step_windows(obstacle: np.ndarray, field: np.ndarray, pose: np.ndarray, cell_size: float,
+                 half: int = _STEP_HALF) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``[B, 2 half + 1, 2 half + 1]`` windows of the maps around each agent's cell.
+
+    Args:
+      obstacle: bool[B, H, W]; cells off the map read True.
+      field: f32[B, H, W]; cells off the map read +inf.
+      pose: f32[B, 3] (map frame).
+
+    Returns:
+      (obstacle windows, field windows, offset f32[B, 2]): a window's frame is the map's
+      shifted by ``offset`` (x, y) metres, so ``pose[:, :2] - offset`` is the pose in it.
+    """
+    B, H, W = obstacle.shape
+    n = 2 * half + 1
+    out_obstacle = np.ones((B, n, n), bool)
+    out_field = np.full((B, n, n), np.inf, np.float32)
+    ci = np.clip(np.floor(pose[:, 1] / cell_size).astype(int), 0, H - 1)
+    cj = np.clip(np.floor(pose[:, 0] / cell_size).astype(int), 0, W - 1)
+    for b in range(B):
+        i0, j0 = ci[b] - half, cj[b] - half
+        a0, a1 = max(i0, 0), min(i0 + n, H)
+        b0, b1 = max(j0, 0), min(j0 + n, W)
+        out_obstacle[b, a0 - i0:a1 - i0, b0 - j0:b1 - j0] = obstacle[b, a0:a1, b0:b1]
+        out_field[b, a0 - i0:a1 - i0, b0 - j0:b1 - j0] = field[b, a0:a1, b0:b1]
+    offset = np.stack([(cj - half) * cell_size, (ci - half) * cell_size], -1).astype(np.float32)
+    return out_obstacle, out_field, offset
+
+
 class Planner:
     """Batched planning for ``batch_size`` slots on ``shape`` maps of ``cell_size`` cells.
 
@@ -88,11 +124,14 @@ class Planner:
         self.floor_check = floor_check
         grid = self.grid
 
+        window = GridSpec((2 * _STEP_HALF + 1,) * 2, cell_size, (0.0, 0.0))
+
         def step_one(obstacle, field, goal, pose, camera):
-            return plan_step(obstacle, field, goal, pose, params, grid, camera)
+            return plan_step(obstacle, field, goal, pose, params, window, camera,
+                             window_cells=STEP_WINDOW)
 
         def step_blind(obstacle, field, goal, pose):
-            return plan_step(obstacle, field, goal, pose, params, grid)
+            return plan_step(obstacle, field, goal, pose, params, window, window_cells=STEP_WINDOW)
 
         self._params, self._strategy = params, strategy
         self._vectorised = resolve_strategy(strategy) == "vmap"
@@ -170,7 +209,24 @@ class Planner:
 
     def step(self, obstacle, field, goal, pose, camera: CameraView | None) -> StepPlan:
         """One step of all B slots: obstacle bool[B, H, W], field f32[B, H, W], goal f32[B, 2],
-        pose f32[B, 3] (map frame), camera a ``CameraView`` of [B, ...] arrays (map frame)."""
-        args = (np.asarray(obstacle), np.asarray(field), np.asarray(goal, np.float32),
-                np.asarray(pose, np.float32))
-        return self._step(*args, camera) if self.floor_check else self._step(*args)
+        pose f32[B, 3] (map frame), camera a ``CameraView`` of [B, ...] arrays (map frame).
+
+        Each slot's step runs on the windows of its maps around the agent (``step_windows``),
+        all that ``plan_step`` reads; the plan's points are in the map frame.
+        """
+        pose = np.asarray(pose, np.float32)
+        obstacle, field, offset = step_windows(np.asarray(obstacle), np.asarray(field), pose,
+                                               self.grid.cell_size)
+        local_pose = pose.copy()
+        local_pose[:, :2] -= offset
+        args = (obstacle, field, np.asarray(goal, np.float32) - offset, local_pose)
+        if self.floor_check:
+            # p_cam = R (p_window + offset) + t
+            shift = np.concatenate([offset, np.zeros((len(pose), 1), np.float32)], -1)
+            t = np.asarray(camera.translation) + np.einsum("bij,bj->bi", np.asarray(camera.rotation),
+                                                          shift)
+            plan = self._step(*args, camera._replace(translation=t.astype(np.float32)))
+        else:
+            plan = self._step(*args)
+        return plan._replace(short_term_goal=np.asarray(plan.short_term_goal) + offset,
+                             projected_target=np.asarray(plan.projected_target) + offset)
