@@ -32,7 +32,8 @@ import dataclasses
 import math
 
 import torch
-import torch.nn.functional as F
+
+from .morphology import dilate
 
 __all__ = ["OBSTACLE_BAND", "FLOOR_TOL", "NUDGE", "MIN_HITS", "OccupancyMap", "empty", "update",
            "update_from_depth", "inflate", "occupied_cells", "planner_inputs"]
@@ -352,10 +353,7 @@ def inflate(obstacle: torch.Tensor, agent_radius: float, cell_size: float) -> to
     its centre distance to an obstacle cell's centre is below ``agent_radius + cell_size / 2``:
     the same rule as ``eval.scenes.Scene.navigable`` (the free space eroded by the radius).
     """
-    kernel = _disc(agent_radius / cell_size + 0.5, obstacle.device)
-    m = kernel.shape[0] // 2
-    hits = F.conv2d(obstacle[:, None].float(), kernel[None, None], padding=m)
-    return hits[:, 0] > 0.5
+    return dilate(obstacle, _disc(agent_radius / cell_size + 0.5, obstacle.device))
 
 
 def occupied_cells(state: OccupancyMap, min_hits: int = MIN_HITS,

@@ -44,10 +44,10 @@ from typing import Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from eval.scenes.vocabulary import CATEGORIES, FLOOR, category_id
 
+from ..morphology import window_max, window_min
 from ..types import FLOOR_GROUP, OBJECT, TARGET, Detections, GeometryPrediction, StageFrames
 
 __all__ = ["SIMILAR_CATEGORIES", "SIMULATED_DESCRIPTION", "ORACLE_DESCRIPTION", "RenderedStage",
@@ -325,8 +325,8 @@ def depth_edges(depth: torch.Tensor, threshold: float):
         return torch.where(ok & ~border, (prev - 2 * inv + nxt).abs(), 0.0)
 
     edge = valid & (torch.maximum(bend(2), bend(3)) > threshold * inv)
-    hi = F.max_pool2d(z, 3, stride=1, padding=1)
-    lo = -F.max_pool2d(torch.where(valid, -z, -math.inf), 3, stride=1, padding=1)
+    hi = window_max(z, 1)
+    lo = window_min(torch.where(valid, z, math.inf), 1)
     return edge.reshape(shape), lo.reshape(shape), hi.reshape(shape)
 
 
@@ -403,10 +403,7 @@ def _erode(labels: torch.Tensor, k: int) -> torch.Tensor:
     stays where its (2k+1)^2 window holds its label only. The image border does not erode."""
     if k == 0:
         return labels
-    x = F.pad(labels[:, None].double(), (k, k, k, k), mode="replicate")
-    hi = F.max_pool2d(x, 2 * k + 1, stride=1)[:, 0]
-    lo = -F.max_pool2d(-x, 2 * k + 1, stride=1)[:, 0]
-    return torch.where((hi == lo), labels, 0)
+    return torch.where(window_max(labels, k) == window_min(labels, k), labels, 0)
 
 
 def _per_label(labels: torch.Tensor, values: torch.Tensor, n: int) -> torch.Tensor:
