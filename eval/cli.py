@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -137,6 +138,30 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+CACHE_ENV = "MVPNAV_JAX_CACHE"
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where the agent's commands keep XLA's compiled kernels: ``$MVPNAV_JAX_CACHE`` (empty: no
+    cache), else ``$XDG_CACHE_HOME/mvpnav-jax/xla`` (``~/.cache`` by default)."""
+    if CACHE_ENV in os.environ:
+        return Path(os.environ[CACHE_ENV]) if os.environ[CACHE_ENV] else None
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "mvpnav-jax" / "xla"
+
+
+def _enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache: a run compiles a few dozen kernels (a stage solver
+    per crop shape, the step, the renderer), 20 s of a 24-episode run on this CPU; the next run
+    loads them."""
+    import jax
+
+    path = compilation_cache_dir()
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.command in ("eval", "ablate") or (args.command == "bench" and args.target == "eval"):
         from mvpnav_jax import configure_host_devices
@@ -145,6 +170,7 @@ def _run(args: argparse.Namespace) -> int:
             configure_host_devices()
         except RuntimeError:  # called in a process that already uses JAX: its devices stay
             pass
+        _enable_compilation_cache()
         cfg = _load_run_config(args)
         if args.command == "eval":
             from .run_eval import print_results, run_eval

@@ -1,8 +1,16 @@
 """Shared fixtures: planner maps from real ProcTHOR houses and from the house-like generator."""
+import atexit
 import os
+import shutil
+import tempfile
 
 # Two host devices, so the sharded batching strategy is exercised; must precede importing jax.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+# The agent's commands keep compiled kernels on disk (eval.cli.compilation_cache_dir): the suite's
+# go to one temporary folder, shared with its subprocesses, not to the user's cache.
+if "MVPNAV_JAX_CACHE" not in os.environ:
+    os.environ["MVPNAV_JAX_CACHE"] = tempfile.mkdtemp(prefix="mvpnav-xla-")
+    atexit.register(shutil.rmtree, os.environ["MVPNAV_JAX_CACHE"], ignore_errors=True)
 
 from pathlib import Path  # noqa: E402
 

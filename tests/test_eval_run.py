@@ -96,10 +96,21 @@ def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
     assert len(keys) == len(set(keys)) == 4  # nothing lost, nothing run twice
     clean = _by_key(_records(sequential))  # the first three episodes of the same list
     assert {k: v for k, v in _by_key(resumed).items() if k in clean} == clean
+    assert any(Path(os.environ[cli.CACHE_ENV]).iterdir())  # compiled kernels kept for the next run
     # resuming a finished folder of another config is refused
     other = subprocess.run(command + ["--resume", "protocol.max_steps=41"], cwd=REPO,
                            capture_output=True, text=True, timeout=600)
     assert other.returncode == 2 and "another run" in other.stderr
+
+
+def test_compilation_cache_dir_follows_the_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path / "x"))
+    assert cli.compilation_cache_dir() == tmp_path / "x"
+    monkeypatch.setenv(cli.CACHE_ENV, "")
+    assert cli.compilation_cache_dir() is None
+    monkeypatch.delenv(cli.CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cli.compilation_cache_dir() == tmp_path / "mvpnav-jax" / "xla"
 
 
 @pytest.mark.parametrize("override, named", [
