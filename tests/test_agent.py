@@ -113,3 +113,29 @@ def test_rejected_target_is_suppressed_and_exploration_resumes(house):
     assert bool(gssl.suppressed[0].any())
     suppressed = gssl.suppressed[0].nonzero().flatten()
     assert (gssl.label[0, suppressed] == torch.tensor(s.main[0])).all()
+
+
+def test_an_unfinished_explore_stage_keeps_its_goal_while_it_is_worth_it(house):
+    scene, arrays = house
+    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
+    agent = BatchAgent([scene], arrays, AgentSettings(), geometry, segmentation,
+                       make_reasoner("cooccurrence"), 1)
+    ep = _sofa_episode(scene)
+    agent.start(0, EpisodeJob("k", ep, 0, 1))
+    s = agent.slots[0]
+    agent.goal[0] = (2.0, 3.0)  # map frame: cell (60, 40)
+    agent.unknown[0] = False
+    agent.unknown[0, 70, 40] = True  # unknown 0.5 m from g_mid
+    s.unfinished = True
+    assert agent._keeps_goal(0, s)
+    s.kept = AgentSettings().keep_goal_stages  # kept often enough
+    assert not agent._keeps_goal(0, s)
+    s.kept = 0
+    agent.obstacle[0, 60, 40] = True  # g_mid turned out to be an obstacle
+    assert not agent._keeps_goal(0, s)
+    agent.obstacle[0, 60, 40] = False
+    agent.unknown[0, 70, 40], agent.unknown[0, 90, 40] = False, True  # 1.5 m: nothing to see
+    assert not agent._keeps_goal(0, s)
+    agent.unknown[0, 70, 40] = True
+    s.unfinished = False  # the stage ended at g_mid, or near it
+    assert not agent._keeps_goal(0, s)

@@ -92,6 +92,8 @@ class _Slot:
     mode: str = "explore"
     target: int = -1  # GSSL slot of the find-mode target
     goal_far: bool = True  # g_mid was beyond replan_radius when planned
+    unfinished: bool = False  # the stage ran out of steps before g_mid
+    kept: int = 0  # stages in a row that kept their g_mid
     judge_turns: int = 0
     judge_steps: int = 0
     judge_attempts: int = 0
@@ -323,8 +325,9 @@ class BatchAgent:
             entering = s.goal_far and gap <= float(cfg.params.replan_radius)
             if entering and s.mode == "explore" and s.stage_steps >= cfg.min_stage_steps:
                 s.needs_stage = True
-            if (s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b])
-                    or cfg.replan_every_step):
+            elif s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b]):
+                s.needs_stage, s.unfinished = True, True  # on its way to g_mid
+            if cfg.replan_every_step:
                 s.needs_stage = True
             self._check_stuck(b, s, local[b])
         return finished
@@ -343,7 +346,7 @@ class BatchAgent:
         if moved < cfg.stuck_distance:
             s.phase, s.todo = RECOVER, cfg.recovery_steps
             s.recovery_turn = TURN_LEFT if s.rng.random() < 0.5 else TURN_RIGHT
-            s.needs_stage = False
+            s.needs_stage, s.unfinished = False, False
 
     def _mark_collision(self, b: int, pose: np.ndarray) -> None:
         """Mark where the agent tried to go as an obstacle in its own map (the robot felt it)."""
@@ -408,6 +411,10 @@ class BatchAgent:
             else:
                 headings[k] = poses[k, 2] + DIRECTION_OFFSETS[DIRECTIONS.index(d.direction)]
                 explore[k] = 1.0
+                if self._keeps_goal(b, s):
+                    goal[k], use_goal[k] = self.goal[b], True
+            s.kept = s.kept + 1 if use_goal[k] and s.mode == "explore" else 0
+            s.unfinished = False
         self.perception.gssl = G.set_scores(self.perception.gssl, scores, scored)
         entities = G.to_entities(select_rows(self.perception, index).gssl, cfg.planner_entities)
         goals, has_goal, fields = self.planner.stage(self.obstacle[rows], self.unknown[rows],
@@ -426,6 +433,21 @@ class BatchAgent:
             if s.want_snapshot and s.snapshot is None:
                 s.snapshot = self._snapshot(b, k, entities, poses[k], headings[k], explore[k],
                                             goal[k], use_goal[k])
+
+    def _keeps_goal(self, b: int, s: _Slot) -> bool:
+        """Whether an explore stage that ran out of steps on its way to g_mid keeps that g_mid
+        (at most ``keep_goal_stages`` times in a row): it is still free in the new map and still
+        has unknown cells within ``keep_goal_unknown`` metres. Re-deciding every 30 steps, with
+        directions relative to the agent's heading, sends it back and forth between far goals."""
+        cfg = self.settings
+        if not s.unfinished or s.kept >= cfg.keep_goal_stages:
+            return False
+        H, W = self.shape
+        i, j = (self.goal[b, ::-1] / self.cell).astype(int)
+        if not (0 <= i < H and 0 <= j < W) or self.obstacle[b, i, j]:
+            return False
+        r = int(math.ceil(cfg.keep_goal_unknown / self.cell))
+        return bool(self.unknown[b, max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1].any())
 
     def _perceive(self, rows: list[int]) -> None:
         """The stage's frames of ``rows`` through the backends into the map and the GSSL."""
