@@ -4,8 +4,9 @@ The reference runs one episode at a time and recomputes everything at every step
 the new frame, reasoning, the value map and a global Eikonal solve), as the peers' loops do
 (SemExp, the MVP-Nav release); the batched agent runs ``run.batch_size`` slots with the paper's
 stages. Both run the same config and episodes (the reference the first
-``reference_episodes``), measured side by side in one process; wall time includes compilation,
-reported apart from a second, warm pass of the batched agent.
+``reference_episodes``), measured side by side in one process; wall time includes compilation
+(or loading the kernels from the compilation cache, ``eval.cli``), reported apart from a second,
+warm pass of the batched agent.
 """
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
           f"{len(ref_records)} episodes, one at a time, everything recomputed every step")
     print("| loop | episodes per hour | mean steps | SR |")
     print("|---|---|---|---|")
-    print(f"| batched, first pass (with compilation) | {cold:.0f} | "
+    print(f"| batched, first pass (compiling, or loading the cache) | {cold:.0f} | "
           f"{row['mean_steps']['batched']:.0f} | {row['success']['batched']:.2f} |")
     print(f"| batched, warm | {warm:.0f} | {row['mean_steps']['batched']:.0f} | "
           f"{row['success']['batched']:.2f} |")
