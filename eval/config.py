@@ -132,11 +132,12 @@ class PerceptionConfig:
     geometry: str = "simulated"
     segmentation: str = "simulated"
     oracle: bool = False
-    occupancy_stride: int = 2
-    min_baseline: float = 0.3
-    iou_threshold: float = 0.15
-    gssl_capacity: int = 128
-    map_range: float = 5.0
+    # the agent's defaults (eval.agent.AgentSettings), which these set
+    occupancy_stride: int = AgentSettings.occupancy_stride
+    min_baseline: float = AgentSettings.min_baseline
+    iou_threshold: float = AgentSettings.iou_threshold
+    gssl_capacity: int = AgentSettings.gssl_capacity
+    map_range: float = AgentSettings.map_range
     simulated: SimulatedConfig = dataclasses.field(default_factory=SimulatedConfig)
 
 
