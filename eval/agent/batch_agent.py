@@ -92,7 +92,7 @@ class _Slot:
     mode: str = "explore"
     target: int = -1  # GSSL slot of the find-mode target
     goal_far: bool = True  # g_mid was beyond replan_radius when planned
-    unfinished: bool = False  # the stage ran out of steps before g_mid
+    unfinished: bool = False  # the explore stage ran out of steps before g_mid
     kept: int = 0  # stages in a row that kept their g_mid
     judge_turns: int = 0
     judge_steps: int = 0
@@ -326,7 +326,8 @@ class BatchAgent:
             if entering and s.mode == "explore" and s.stage_steps >= cfg.min_stage_steps:
                 s.needs_stage = True
             elif s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b]):
-                s.needs_stage, s.unfinished = True, True  # on its way to g_mid
+                # still on its way to g_mid (in explore mode, to a goal it may keep)
+                s.needs_stage, s.unfinished = True, s.mode == "explore"
             if cfg.replan_every_step:
                 s.needs_stage = True
             self._check_stuck(b, s, local[b])
