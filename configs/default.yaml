@@ -81,6 +81,7 @@ agent:
   judge_max_turns: 6         # turns judge mode may take to face the target
   judge_stop_gap: 0.4        # then steps toward it while farther than this from its surface
   judge_max_steps: 4         # (at most this many steps, while its own map is free ahead)
+  judge_frames: 8            # the judge looks at the agent's latest frames (approach and turns)
   keep_goal_stages: 2        # an explore stage out of steps before g_mid keeps it (stages in a row)
   keep_goal_unknown: 1.0     # while g_mid is free with unknown cells this close (m)
   stuck_steps: 12            # no stuck_distance of progress in this many steps: recovery

@@ -385,6 +385,7 @@ def _check(ok: bool, key: str, value, must: str):
 
 _AT_LEAST_1 = ("run.num_scenes", "run.episodes", "run.batch_size", "run.checkpoint_every",
                "agent.stage_max_frames", "agent.stage_max_steps", "agent.judge_max_turns",
+               "agent.judge_frames",
                "agent.stuck_steps", "agent.planner_entities", "perception.occupancy_stride",
                "perception.gssl_capacity")
 _AT_LEAST_0 = ("agent.scan_turns", "agent.min_stage_steps", "agent.recovery_steps",

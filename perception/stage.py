@@ -88,6 +88,19 @@ class StageBuffer:
             self._data[k][b, slot] = v[b].to(self._data[k].dtype)
         self.count[b] += 1
 
+    def latest(self, episode: int, name: str, n: int) -> torch.Tensor:
+        """The last ``min(n, count)`` frames of field ``name`` ("rgb", "cam_to_world" or an
+        added observation) of one episode, oldest first: [k, ...]; nothing is dropped.
+
+        Raises:
+          KeyError: no field ``name`` (or nothing added since the last reset).
+        """
+        if name not in self._data:
+            raise KeyError(f"the stage buffer holds no field {name!r}; it holds "
+                           f"{sorted(self._data)}")
+        count = int(self.count[episode])
+        return self._data[name][episode, max(count - n, 0):count]
+
     def take(self, episodes: torch.Tensor | None = None
              ) -> tuple[StageFrames, dict[str, torch.Tensor]]:
         """The stage so far of ``episodes`` bool[B] (None: all), whose frames are then dropped.

@@ -139,3 +139,62 @@ def test_an_unfinished_explore_stage_keeps_its_goal_while_it_is_worth_it(house):
     agent.unknown[0, 70, 40] = True
     s.unfinished = False  # the stage ended at g_mid, or near it
     assert not agent._keeps_goal(0, s)
+
+
+def test_the_judge_looks_at_the_latest_frames(house):
+    # a wall-mounted goal leaves the view as the agent closes in: the judge sees the approach too
+    scene, arrays = house
+    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
+    settings = AgentSettings(judge_frames=4)
+    agent = BatchAgent([scene], arrays, settings, geometry, segmentation,
+                       make_reasoner("cooccurrence"), 1)
+    agent.start(0, EpisodeJob("k", _sofa_episode(scene), 0, 1))
+    s = agent.slots[0]
+    assert agent._judge_frames(0) == (None, None) and agent._evidence(s, None) == 0.0
+    h, w = agent.camera.height, agent.camera.width
+    goal_px = [0.5, 0.0, 0.03, 0.0, 0.0, 0.0]  # fraction of goal pixels per frame, oldest first
+    for k, share in enumerate(goal_px):
+        category = torch.zeros(1, h, w, dtype=torch.int32)
+        category.view(-1)[:int(share * h * w)] = s.main[0]
+        agent.buffer.add(torch.full((1, h, w, 3), k, dtype=torch.uint8), torch.eye(4)[None],
+                         depth=torch.ones(1, h, w), category=category,
+                         instance=torch.zeros(1, h, w, dtype=torch.int32), K=torch.eye(3)[None])
+    rgb, category = agent._judge_frames(0)
+    assert rgb.shape == (4, h, w, 3) and rgb[:, 0, 0, 0].tolist() == [2, 3, 4, 5]
+    # the best of the last four frames; the 50 % frame is too old
+    assert agent._evidence(s, category) == pytest.approx(0.03, abs=1.0 / (h * w))
+
+
+def test_a_slots_perception_does_not_depend_on_the_slots_beside_it(house):
+    # stages of different lengths processed together were padded to the longest, and the scale
+    # fit's sums over padded frames rounded differently from the stage alone
+    scene, arrays = house
+    episodes = sample_episodes(scene, 4, seed=0)
+    settings = AgentSettings()
+
+    def agent_(B):
+        geometry, segmentation = make_backends({"geometry": "simulated",
+                                                "segmentation": "simulated"})
+        return BatchAgent([scene], arrays, settings, geometry, segmentation,
+                          make_reasoner("cooccurrence"), B)
+
+    def job(k):
+        ep = episodes[k]
+        return EpisodeJob(f"{ep.scene_id}/{ep.episode_id}", ep, 0, 100 + k)
+
+    pair, alone = agent_(2), agent_(1)
+    pair.start(1, job(1))
+    for _ in range(7):
+        pair.step()
+    pair.start(0, job(0))
+    alone.start(0, job(0))
+    for _ in range(5):
+        pair.step()
+        alone.step()
+    assert pair.buffer.count.tolist() == [5, 12]
+    pair._perceive([0, 1])
+    alone._perceive([0])
+    for a, b in [(pair.perception.occupancy.floor[0], alone.perception.occupancy.floor[0]),
+                 (pair.perception.occupancy.obstacle[0], alone.perception.occupancy.obstacle[0]),
+                 (pair.perception.gssl.center[0], alone.perception.gssl.center[0])]:
+        assert torch.equal(a, b)

@@ -525,3 +525,16 @@ def test_stage_buffer_takes_some_episodes_and_keeps_the_others():
     assert frames.valid.shape == (1, 4) and obs["depth"][0, 3, 0, 0].item() == 3.0
     with pytest.raises(ValueError, match="no episode"):
         buf.take(torch.zeros(3, dtype=torch.bool))
+
+
+def test_stage_buffer_latest_frames_of_one_episode():
+    B, h, w = 2, 2, 2
+    buf = StageBuffer(0.88, batch_size=B)
+    for k in range(5):
+        buf.add(torch.full((B, h, w, 3), k, dtype=torch.uint8), torch.eye(4).repeat(B, 1, 1),
+                torch.tensor([True, k < 2]), depth=torch.full((B, h, w), float(k)))
+    assert buf.latest(0, "depth", 3)[:, 0, 0].tolist() == [2.0, 3.0, 4.0]
+    assert buf.latest(1, "rgb", 3)[:, 0, 0, 0].tolist() == [0, 1]  # it holds only two
+    assert buf.count.tolist() == [5, 2]  # nothing is dropped
+    with pytest.raises(KeyError, match="'category'"):
+        buf.latest(0, "category", 3)

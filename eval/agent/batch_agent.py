@@ -16,7 +16,7 @@ Collisions mark the cells the agent tried to enter in its own map; no progress f
 What the agent reads: its frames (through the perception backends), odometry (its pose), its own
 map and GSSL. The simulated backends stand in for the foundation models and read the renderer's
 ground truth, with noise (``perception.backends.simulated``); the simulated judge reads how much
-of the judge frame truly shows the goal category (``JudgeRequest.evidence``), standing in for a
+of the judge frames truly shows the goal category (``JudgeRequest.evidence``), standing in for a
 VLM looking at it. Nothing else reads the scene.
 
 Legend: ``B`` slots, ``H, W`` map, ``h, w`` image, ``C`` categories.
@@ -264,10 +264,11 @@ class BatchAgent:
                 and self._clear_ahead(b, pose)):
             s.judge_steps += 1
             return MOVE_FORWARD
+        rgb, category = self._judge_frames(b)
         verdict = self.reasoner.verify(JudgeRequest(
             episode_key=s.job.key, attempt=s.judge_attempts, goal=self._goal_spec(s),
-            label=int(self.perception.gssl.label[b, s.target]), evidence=self._evidence(b, s),
-            images=self.obs.rgb[b][None] if self.obs is not None else None))
+            label=int(self.perception.gssl.label[b, s.target]),
+            evidence=self._evidence(s, category), images=rgb))
         s.judge_attempts += 1
         if verdict.fallback:
             s.fallbacks.append(verdict.fallback)
@@ -289,12 +290,25 @@ class BatchAgent:
         inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
         return bool(inside.all() and not self.obstacle[b, i, j].any())
 
-    def _evidence(self, b: int, s: _Slot) -> float:
-        """SIMULATION STAND-IN for what a VLM sees in the judge frame: the fraction of its pixels
-        that truly show the goal category (from the renderer)."""
+    def _judge_frames(self, b: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The frames the judge looks at: slot ``b``'s latest ``judge_frames`` frames (the current
+        one when its stage buffer was just taken), RGB u8[T, h, w, 3] and the renderer's
+        categories i32[T, h, w] (for the simulated judge only); (None, None) before any frame."""
+        if int(self.buffer.count[b]) > 0:
+            n = self.settings.judge_frames
+            return (self.buffer.latest(b, "rgb", n).numpy(),
+                    self.buffer.latest(b, "category", n).numpy())
         if self.obs is None:
+            return None, None
+        return self.obs.rgb[b][None], self.obs.category[b][None]
+
+    @staticmethod
+    def _evidence(s: _Slot, category: np.ndarray | None) -> float:
+        """SIMULATION STAND-IN for what a VLM sees in the judge frames: the largest fraction of a
+        frame's pixels that truly show the goal category (from the renderer)."""
+        if category is None:
             return 0.0
-        return float(np.isin(self.obs.category[b], s.main).mean())
+        return float(np.isin(category, s.main).mean(axis=(1, 2)).max())
 
     def _after_step(self, actions: np.ndarray) -> list[EpisodeOutcome]:
         """Frames into the stage buffers, collisions into the maps, stage and episode ends."""
@@ -451,37 +465,40 @@ class BatchAgent:
         return bool(self.unknown[b, max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1].any())
 
     def _perceive(self, rows: list[int]) -> None:
-        """The stage's frames of ``rows`` through the backends into the map and the GSSL."""
+        """The stage's frames of ``rows`` through the backends into the map and the GSSL, one
+        slot at a time: stacking slots pads their stages to the longest, and the reductions over
+        padded frames (the scale fit's) round differently, so an episode's result would depend on
+        the episodes beside it. Most stage ends come one at a time anyway."""
+        for b in rows:
+            self._perceive_one(b)
+
+    def _perceive_one(self, b: int) -> None:
         cfg = self.settings
-        mask = torch.zeros(self.B, dtype=torch.bool)
-        mask[rows] = True
-        frames, obs = self.buffer.take(mask)
-        index = torch.tensor(rows)
+        s = self.slots[b]
+        frames, obs = self.buffer.take(torch.arange(self.B) == b)
+        index = torch.tensor([b])
         stage = RenderedStage(
             depth=obs["depth"].float(), category=obs["category"].long(),
             instance=obs["instance"].long(), rgb=frames.rgb, K=obs["K"].float(),
             camera_pose=frames.cam_to_world.float(),
-            episode_seed=torch.tensor([self.slots[b].job.seed for b in rows], dtype=torch.int64),
-            stage_index=torch.tensor([self.slots[b].stage for b in rows], dtype=torch.int64))
-        prompts = [[CATEGORIES[c] for c in self.slots[b].main + self.slots[b].sub] for b in rows]
+            episode_seed=torch.tensor([s.job.seed], dtype=torch.int64),
+            stage_index=torch.tensor([s.stage], dtype=torch.int64))
         pred = self.geometry.predict(frames, stage)
-        detections = self.segmentation.detect(frames, prompts, stage)
+        detections = self.segmentation.detect(frames, [[CATEGORIES[c] for c in s.main + s.sub]],
+                                              stage)
         sub = select_rows(self.perception, index)
         sub, _ = stage_update(sub, frames, pred, detections, self.kinds[index],
                               min_baseline=cfg.min_baseline, iou_threshold=cfg.iou_threshold,
                               occupancy_stride=cfg.occupancy_stride, map_range=cfg.map_range)
         if cfg.exploration_memory:
-            sub.gssl = G.mark_explored(sub.gssl, self._near(sub.gssl, rows))
+            sub.gssl = G.mark_explored(sub.gssl, self._near(sub.gssl, [b]))
         sub.gssl, new_slot = G.prune(sub.gssl, sub.frames_seen, max_age=cfg.stage_max_frames)
-        for k, b in enumerate(rows):
-            s = self.slots[b]
-            if s.target >= 0:
-                s.target = int(new_slot[k, s.target])
-                if s.target < 0:
-                    s.mode = "explore"
+        if s.target >= 0:
+            s.target = int(new_slot[0, s.target])
+            if s.target < 0:
+                s.mode = "explore"
         write_rows(self.perception, index, sub)
-        for b in rows:
-            self.slots[b].stage += 1
+        s.stage += 1
 
     def _near(self, gssl: G.GSSL, rows: list[int]) -> torch.Tensor:
         """bool[E, N]: entities within ``explored_radius`` of their agent."""

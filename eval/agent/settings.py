@@ -28,6 +28,9 @@ class AgentSettings:
       judge_stop_gap, judge_max_steps: facing the target, judge mode steps forward (at most
         ``judge_max_steps`` times) while it is farther than ``judge_stop_gap`` metres from the
         target's seen surface and the agent's map is free ahead, then verifies.
+      judge_frames: the agent's latest frames the judge looks at (the approach and the turns
+        toward the target): an object above the camera's view when close, as a wall-mounted
+        TV, is in the frames of the approach.
       keep_goal_stages, keep_goal_unknown: an explore stage that ran out of steps before g_mid
         keeps that g_mid for the next stage (at most ``keep_goal_stages`` stages in a row; 0:
         never) while it is free and has unknown cells within ``keep_goal_unknown`` metres.
@@ -57,6 +60,7 @@ class AgentSettings:
     judge_max_turns: int = 6
     judge_stop_gap: float = 0.4
     judge_max_steps: int = 4
+    judge_frames: int = 8
     keep_goal_stages: int = 2
     keep_goal_unknown: float = 1.0
     stuck_steps: int = 12

@@ -1,10 +1,11 @@
 """The simulated judge: a SIMULATION STAND-IN for the VLM's judge-mode verification.
 
-The paper's VLM looks at the judge scan and confirms whether the goal is present. In simulation
-the truth is known from the renderer (``JudgeRequest.evidence``, the fraction of the scan's pixels
-that are truly the goal category near the entity); this judge reports it, wrong with probability
-``1 - accuracy``. Each verdict draws from its own random stream, seeded by a stable hash of
-``(seed, episode_key, attempt)``, so verdicts do not depend on batch order or on the process.
+The paper's VLM looks at the judge frames and confirms whether the goal is present. In
+simulation the truth is known from the renderer (``JudgeRequest.evidence``, the largest fraction
+of a judge frame's pixels that are truly the goal category); this judge reports it, wrong with
+probability ``1 - accuracy``. Each verdict draws from its own random stream, seeded by a stable
+hash of ``(seed, episode_key, attempt)``, so verdicts do not depend on batch order or on the
+process.
 """
 
 from __future__ import annotations

@@ -126,10 +126,11 @@ class JudgeRequest:
       attempt: judge attempt index within the episode (seeds the simulated judge).
       goal: the parsed goal.
       label: the entity's GSSL label.
-      evidence: SIMULATION STAND-IN: the fraction of the judge-scan pixels that are truly the goal
-        category near the entity, computed by the simulator from the renderer (a VLM would look
+      evidence: SIMULATION STAND-IN: the largest fraction of a judge frame's pixels that are
+        truly the goal category, computed by the simulator from the renderer (a VLM would look
         at the images instead).
-      images: u8[T, h, w, 3] RGB judge-scan frames for a vision backend, or None.
+      images: u8[T, h, w, 3] RGB judge frames (the agent's latest: its approach and its turns
+        toward the entity) for a vision backend, or None.
     """
 
     episode_key: str
