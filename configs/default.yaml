@@ -88,7 +88,6 @@ agent:
   stuck_distance: 0.3
   recovery_steps: 6
   planner_entities: 32       # entity slots passed to the planner
-  explored_radius: 1.5       # entities this close at a stage's end are marked explored
   collision_radius: 0.1      # obstacle disc a collision marks in the agent's own map
   semantic_reprojection: true   # the ablated modules (configs/ablations.yaml)
   exploration_memory: true

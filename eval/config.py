@@ -391,7 +391,7 @@ _AT_LEAST_1 = ("run.num_scenes", "run.episodes", "run.batch_size", "run.checkpoi
 _AT_LEAST_0 = ("agent.scan_turns", "agent.min_stage_steps", "agent.recovery_steps",
                "agent.value_map_snapshots", "agent.trajectory_samples", "reasoning.chat.retries",
                "perception.min_baseline", "agent.collision_radius")
-_POSITIVE = ("agent.judge_radius", "agent.stuck_distance", "agent.explored_radius",
+_POSITIVE = ("agent.judge_radius", "agent.stuck_distance",
              "perception.map_range", "reasoning.chat.timeout")
 _UNIT = ("perception.iou_threshold", "reasoning.judge_accuracy", "planner.eta_explored")
 # planner fields that may be zero; every other planner field must be positive and finite

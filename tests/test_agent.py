@@ -198,3 +198,28 @@ def test_a_slots_perception_does_not_depend_on_the_slots_beside_it(house):
                  (pair.perception.occupancy.obstacle[0], alone.perception.occupancy.obstacle[0]),
                  (pair.perception.gssl.center[0], alone.perception.gssl.center[0])]:
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("memory", [True, False])
+def test_entities_from_an_earlier_stage_are_the_explored_ones(house, memory):
+    # the paper's eta: 1 for an entity new in this stage, 0.5 once detected in an earlier one
+    scene, arrays = house
+    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
+    agent = BatchAgent([scene], arrays, AgentSettings(exploration_memory=memory), geometry,
+                       segmentation, make_reasoner("cooccurrence"), 1)
+    agent.start(0, EpisodeJob("k", _sofa_episode(scene), 0, 1))
+    for _ in range(AgentSettings().turns_per_scan):
+        agent.step()
+    agent._perceive([0])  # the opening scan: everything is new
+    gssl = agent.perception.gssl
+    first = int(gssl.valid[0].sum())
+    assert first > 0 and not bool(gssl.explored[0].any())
+    for _ in range(4):
+        agent.step()
+    agent._perceive([0])
+    gssl = agent.perception.gssl
+    explored = int((gssl.explored[0] & gssl.valid[0]).sum())
+    if memory:
+        assert 0 < explored <= first
+    else:
+        assert explored == 0

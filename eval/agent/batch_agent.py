@@ -487,11 +487,12 @@ class BatchAgent:
         detections = self.segmentation.detect(frames, [[CATEGORIES[c] for c in s.main + s.sub]],
                                               stage)
         sub = select_rows(self.perception, index)
+        detected_before = sub.gssl.valid.clone()
         sub, _ = stage_update(sub, frames, pred, detections, self.kinds[index],
                               min_baseline=cfg.min_baseline, iou_threshold=cfg.iou_threshold,
                               occupancy_stride=cfg.occupancy_stride, map_range=cfg.map_range)
-        if cfg.exploration_memory:
-            sub.gssl = G.mark_explored(sub.gssl, self._near(sub.gssl, [b]))
+        if cfg.exploration_memory:  # the paper's eta: 0.5 once detected in an earlier stage
+            sub.gssl = G.mark_explored(sub.gssl, detected_before)
         sub.gssl, new_slot = G.prune(sub.gssl, sub.frames_seen, max_age=cfg.stage_max_frames)
         if s.target >= 0:
             s.target = int(new_slot[0, s.target])
@@ -499,11 +500,6 @@ class BatchAgent:
                 s.mode = "explore"
         write_rows(self.perception, index, sub)
         s.stage += 1
-
-    def _near(self, gssl: G.GSSL, rows: list[int]) -> torch.Tensor:
-        """bool[E, N]: entities within ``explored_radius`` of their agent."""
-        xy = torch.from_numpy(np.asarray(self.sim.pose, np.float32)[rows, :2])
-        return (gssl.center[..., :2] - xy[:, None]).norm(dim=-1) <= self.settings.explored_radius
 
     def _query(self, b: int, pose: np.ndarray, view) -> StageQuery:
         """The reasoning backend's question for slot ``b``: its goal, pose (map frame), confirmed

@@ -39,10 +39,9 @@ class AgentSettings:
       recovery_steps: scripted steps of a recovery (a turn away, then forward).
       planner_entities: entity rows exported to the planner.
       gssl_capacity: entity slots of the GSSL.
-      explored_radius: entities within this distance of the agent at a stage's end are marked
-        explored (the exploration memory).
       semantic_reprojection: the floor-mask safety check (ablation: off).
-      exploration_memory: explored entities are discounted (ablation: off).
+      exploration_memory: entities detected in an earlier stage are discounted (the paper's
+        eta: 0.5, ``PlannerParams.eta_explored``), new ones are not (ablation: off).
       occupancy_stride, min_baseline, iou_threshold, map_range:
         ``perception.pipeline.stage_update``'s.
       collision_radius: metres; a collision marks a disc this wide where the agent tried to go.
@@ -68,7 +67,6 @@ class AgentSettings:
     recovery_steps: int = 6
     planner_entities: int = 32
     gssl_capacity: int = 128
-    explored_radius: float = 1.5
     semantic_reprojection: bool = True
     exploration_memory: bool = True
     occupancy_stride: int = 2
