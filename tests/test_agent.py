@@ -69,12 +69,19 @@ def _sofa_episode(scene):
     return next(e for e in episodes if e.object_category == "sofa")
 
 
+def _agent(house, settings=AgentSettings(), batch_size=1, perception="oracle", reasoner=None):
+    """A ``BatchAgent`` on ``house`` with ``perception`` backends and the co-occurrence prior."""
+    scene, arrays = house
+    geometry, segmentation = make_backends({"geometry": perception, "segmentation": perception})
+    return BatchAgent([scene], arrays, settings, geometry, segmentation,
+                      reasoner or make_reasoner("cooccurrence"), batch_size)
+
+
 def _run(house, judge_accuracy, max_steps):
     """One oracle-perception episode; returns the agent, the phases and modes it went through."""
-    scene, arrays = house
-    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
-    reasoner = make_reasoner("cooccurrence", judge=SimulatedJudge(accuracy=judge_accuracy))
-    agent = BatchAgent([scene], arrays, AgentSettings(), geometry, segmentation, reasoner, 1)
+    scene, _ = house
+    agent = _agent(house, reasoner=make_reasoner(
+        "cooccurrence", judge=SimulatedJudge(accuracy=judge_accuracy)))
     ep = _sofa_episode(scene)
     key = f"{ep.scene_id}/{ep.episode_id}"
     agent.start(0, EpisodeJob(key, ep, 0, episode_seed(0, key)))
@@ -116,11 +123,8 @@ def test_rejected_target_is_suppressed_and_exploration_resumes(house):
 
 
 def test_an_unfinished_explore_stage_keeps_its_goal_while_it_is_worth_it(house):
-    scene, arrays = house
-    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
-    agent = BatchAgent([scene], arrays, AgentSettings(), geometry, segmentation,
-                       make_reasoner("cooccurrence"), 1)
-    ep = _sofa_episode(scene)
+    agent = _agent(house)
+    ep = _sofa_episode(house[0])
     agent.start(0, EpisodeJob("k", ep, 0, 1))
     s = agent.slots[0]
     agent.goal[0] = (2.0, 3.0)  # map frame: cell (60, 40)
@@ -143,12 +147,8 @@ def test_an_unfinished_explore_stage_keeps_its_goal_while_it_is_worth_it(house):
 
 def test_the_judge_looks_at_the_latest_frames(house):
     # a wall-mounted goal leaves the view as the agent closes in: the judge sees the approach too
-    scene, arrays = house
-    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
-    settings = AgentSettings(judge_frames=4)
-    agent = BatchAgent([scene], arrays, settings, geometry, segmentation,
-                       make_reasoner("cooccurrence"), 1)
-    agent.start(0, EpisodeJob("k", _sofa_episode(scene), 0, 1))
+    agent = _agent(house, AgentSettings(judge_frames=4))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
     s = agent.slots[0]
     assert agent._judge_frames(0) == (None, None) and agent._evidence(s, None) == 0.0
     h, w = agent.camera.height, agent.camera.width
@@ -168,21 +168,14 @@ def test_the_judge_looks_at_the_latest_frames(house):
 def test_a_slots_perception_does_not_depend_on_the_slots_beside_it(house):
     # stages of different lengths processed together were padded to the longest, and the scale
     # fit's sums over padded frames rounded differently from the stage alone
-    scene, arrays = house
-    episodes = sample_episodes(scene, 4, seed=0)
-    settings = AgentSettings()
-
-    def agent_(B):
-        geometry, segmentation = make_backends({"geometry": "simulated",
-                                                "segmentation": "simulated"})
-        return BatchAgent([scene], arrays, settings, geometry, segmentation,
-                          make_reasoner("cooccurrence"), B)
+    episodes = sample_episodes(house[0], 4, seed=0)
 
     def job(k):
         ep = episodes[k]
         return EpisodeJob(f"{ep.scene_id}/{ep.episode_id}", ep, 0, 100 + k)
 
-    pair, alone = agent_(2), agent_(1)
+    pair = _agent(house, batch_size=2, perception="simulated")
+    alone = _agent(house, perception="simulated")
     pair.start(1, job(1))
     for _ in range(7):
         pair.step()
@@ -203,11 +196,8 @@ def test_a_slots_perception_does_not_depend_on_the_slots_beside_it(house):
 @pytest.mark.parametrize("memory", [True, False])
 def test_entities_from_an_earlier_stage_are_the_explored_ones(house, memory):
     # the paper's eta: 1 for an entity new in this stage, 0.5 once detected in an earlier one
-    scene, arrays = house
-    geometry, segmentation = make_backends({"geometry": "oracle", "segmentation": "oracle"})
-    agent = BatchAgent([scene], arrays, AgentSettings(exploration_memory=memory), geometry,
-                       segmentation, make_reasoner("cooccurrence"), 1)
-    agent.start(0, EpisodeJob("k", _sofa_episode(scene), 0, 1))
+    agent = _agent(house, AgentSettings(exploration_memory=memory))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
     for _ in range(AgentSettings().turns_per_scan):
         agent.step()
     agent._perceive([0])  # the opening scan: everything is new
