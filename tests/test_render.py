@@ -213,6 +213,29 @@ def test_facing_a_wall_and_a_low_box(arrays):
     assert (pitched[math.floor(horizon) + 1:] == FLOOR).any()
 
 
+def test_an_object_taller_than_the_walls_shows_over_a_wall():
+    """Walks stop at a wall that hides everything behind it, but not where an object stands taller
+    than the walls: a 4.5 m shelf 2 m behind a 2.5 m partition 3 m ahead, across the whole view,
+    shows above it, as embree sees it; the same shelf 2 m high stays hidden."""
+    room = Room(0, "office", np.array([[0, 0], [8, 0], [8, 3], [0, 3.0]]))
+    walls = [Wall((0, 0), (8, 0)), Wall((8, 0), (8, 3)), Wall((8, 3), (0, 3)), Wall((0, 3), (0, 0)),
+             Wall((4.0, 0.0), (4.0, 3.0))]
+    shelf = category_id("cabinet")
+    pose = (1.0, 1.5, 0.0)
+    seen = []
+    for height in (4.5, 2.0):
+        scene = Scene.build("partition", [room], walls, [],
+                            [SceneObject("cabinet", (6.0, 1.5, height / 2), (0.4, 0.4, height))])
+        obs = render(stack_scenes([scene]), 0, jnp.asarray(pose, jnp.float32), CAMERA)
+        category, depth = np.asarray(obs.category), np.asarray(obs.depth)
+        ref_depth, ref_category = EmbreeCamera(scene).view(pose, CAMERA)
+        both = (depth > 0) & (ref_depth > 0)
+        assert (category[both] == ref_category[both]).mean() > 0.98
+        seen.append(int((category == shelf).sum()))
+        assert abs(seen[-1] - int((ref_category == shelf).sum())) <= 0.1 * max(seen[-1], 10)
+    assert seen[0] > 30 and seen[1] == 0, seen
+
+
 def test_camera_conventions():
     K = CAMERA.intrinsics()
     assert K.dtype == np.float32

@@ -17,7 +17,9 @@ The nearest hit wins. Two ways of walking, by the pitch (a static choice):
   cells holding one solid (a wall, a lintel of one height, one object in one band layer); each
   run is a rectangle in (metres over the floor, height) that every ray of the column meets
   exactly as above. A solid past the ``_RUNS``-th run of its walk is not seen (walks through
-  several cluttered rooms; 16 runs were enough in every test view).
+  several cluttered rooms; 16 runs were enough in every test view). The walks stop once every
+  one has left the grid or entered a wall as high as the scene's tallest object: nothing behind
+  such a wall can be seen, and the walls of the room around the agent end most walks.
 - other pitches: each pixel walks alone, ``_ROWS_PER_MARCH`` image rows at a time, testing each
   cell's solids as it enters it, until every ray of those rows has met something nearer than its
   walk has come or left the grid. Much more walking: ~20x slower than pitch 0.
@@ -56,6 +58,7 @@ from .scene_arrays import SceneArrays
 __all__ = ["CameraConfig", "Observation", "camera_pose", "render", "render_batch"]
 
 _RUNS = 24  # runs of one solid (wall, lintel, object band) kept per walk; 16 sufficed in tests
+_CHUNK = 32  # cells walked between checks that every walk of a column group is done
 _ROWS_PER_MARCH = 8  # image rows marched together at a pitch: they stop when all are done
 _LIGHT = np.array([0.4, 0.25, 0.88]) / np.linalg.norm([0.4, 0.25, 0.88])  # towards the light
 _AMBIENT = 0.45
@@ -290,28 +293,57 @@ def _first_reaching(cum, target, pick) -> jax.Array:
     return lo
 
 
-def _collect(arrays: SceneArrays, scene, origin_xy, angle, n_steps: int) -> _Runs:
-    """Walk ``n_steps`` cells from ``origin_xy`` f32[2] (grid cells from the grid corner) along
-    ``angle`` f32[G] and collect the first ``_RUNS`` runs of cells holding the same solid: a wall,
-    a lintel of one height, or one object in one band layer."""
+def _collect(arrays: SceneArrays, scene, origin_xy, angle, height: float, n_steps: int) -> _Runs:
+    """Walk up to ``n_steps`` cells from ``origin_xy`` f32[2] (grid cells from the grid corner)
+    along ``angle`` f32[G] and collect the first ``_RUNS`` runs of cells holding the same solid: a
+    wall, a lintel of one height, or one object in one band layer.
+
+    The walks go ``_CHUNK`` cells at a time and stop once every walk has left the grid or entered
+    a wall cell that hides all behind it: a wall as high as the tallest object, above the camera at
+    ``height``. A ray meets such a wall's side or passes over its top while climbing, above every
+    solid, so the cells behind it change no pixel, and the frames equal a full walk's."""
     G = angle.shape[0]
     slots = 1 + arrays.band_instance.shape[1]
     dda = _dda(origin_xy, angle, arrays.cell_size)
+    wall_height = arrays.wall_height[scene]
+    opaque = (wall_height >= arrays.solid_top[scene]) & (wall_height > height)
+    H, W = arrays.shape
 
     def advance(carry, _):
-        count, s_in, face, prev, started, ended = carry
+        count, s_in, face, prev, started, ended, hidden = carry
         i, j, s_out, cross_x, count = _dda_step(dda, count)
         key = _cell(arrays, scene, i, j)
         changed = key != prev
         started = started + ((key != 0) & changed)
         ended = ended + ((prev != 0) & changed)  # a run ended on the step before
-        carry = (count, s_out, jnp.where(cross_x, _X_FACE, _Y_FACE), key, started, ended)
+        outside = (i < 0) | (i >= H) | (j < 0) | (j >= W)  # a walk never comes back to the grid
+        hidden = hidden | outside | (opaque & (key[0] < 0))
+        carry = (count, s_out, jnp.where(cross_x, _X_FACE, _Y_FACE), key, started, ended, hidden)
         return carry, (i, j, s_in, face, started, ended)
 
+    def walk_chunk(state):
+        c, carry, steps = state
+        carry, chunk = jax.lax.scan(advance, carry, None, length=_CHUNK)
+        steps = tuple(jax.lax.dynamic_update_slice_in_dim(a, b, c * _CHUNK, axis=0)
+                      for a, b in zip(steps, chunk))
+        return c + 1, carry, steps
+
+    chunks = -(-n_steps // _CHUNK)
+    N = chunks * _CHUNK
     zero = jnp.zeros((slots, G), jnp.int32)
     carry = (jnp.zeros((2, G), jnp.int32), jnp.zeros(G), jnp.full(G, _X_FACE), jnp.zeros((slots, G)),
-             zero, zero)
-    _, (i, j, s_in, face, started, ended) = jax.lax.scan(advance, carry, None, length=n_steps)
+             zero, zero, jnp.zeros(G, bool))
+    steps = (jnp.zeros((N, G), jnp.int32), jnp.zeros((N, G), jnp.int32), jnp.zeros((N, G)),
+             jnp.zeros((N, G), jnp.int32), jnp.zeros((N, slots, G), jnp.int32),
+             jnp.zeros((N, slots, G), jnp.int32))
+    done, _, (i, j, s_in, face, started, ended) = jax.lax.while_loop(
+        lambda state: (state[0] < chunks) & ~jnp.all(state[1][-1]), walk_chunk, (0, carry, steps))
+    # the steps not walked start and end no run: hold the counts of the last step walked
+    walked = (jnp.arange(N) < done * _CHUNK)[:, None, None]
+    last = done * _CHUNK - 1
+    started = jnp.where(walked, started, started[last])
+    ended = jnp.where(walked, ended, ended[last])
+    n_steps = N  # the steps' length from here on
 
     # run r starts at the first step where r + 1 runs have started, in that step's slot that
     # brings the count past r; it ends where its slot has ended as many runs
@@ -350,17 +382,20 @@ def _nearest(runs: _Runs, height: float, slope, bound):
     inv = _inverse_slope(slope)
     s0 = jnp.where(runs.lo >= runs.hi, jnp.inf, runs.s0)
 
-    def meet(best, c):
-        s_best, run, side_best = best
-        index, s0_c, s1_c, lo_c, hi_c = c
-        enter, hit, side = _enter(s0_c[:, None], s1_c[:, None], lo_c[:, None], hi_c[:, None], inv)
-        hit &= enter < s_best
-        return (jnp.where(hit, enter, s_best), jnp.where(hit, index, run),
-                jnp.where(hit, side, side_best)), None
+    lo, hi = runs.lo - height, runs.hi - height
 
-    per_run = (jnp.arange(s0.shape[1]), s0.T, runs.s1.T, (runs.lo - height).T, (runs.hi - height).T)
+    def meet(c, best):
+        s_best, run, side_best = best
+        at = lambda a: jax.lax.dynamic_index_in_dim(a, c, axis=1)  # noqa: E731  ([G, 1])
+        enter, hit, side = _enter(at(s0), at(runs.s1), at(lo), at(hi), inv)
+        hit &= enter < s_best
+        return (jnp.where(hit, enter, s_best), jnp.where(hit, c, run),
+                jnp.where(hit, side, side_best))
+
+    # the runs come in order along each walk, the missing ones (s0 = inf, never met) last
+    found = jnp.max(jnp.sum(jnp.isfinite(runs.s0), axis=1))
     start = (bound, jnp.full(slope.shape, -1, jnp.int32), jnp.zeros(slope.shape, bool))
-    (s, run, side), _ = jax.lax.scan(meet, start, per_run)
+    s, run, side = jax.lax.fori_loop(0, found, meet, start)
     return s, run, side
 
 
@@ -385,7 +420,7 @@ def _cast_columns(arrays, scene, origin_xy, angle, slope, bound, height: float, 
     Returns:
       (s, category, instance, face), each [G, R]; s = bound and category 0 where no solid is met.
     """
-    runs = _collect(arrays, scene, origin_xy, angle, n_steps)
+    runs = _collect(arrays, scene, origin_xy, angle, height, n_steps)
     s, run, side = _nearest(runs, height, slope, bound)
     pick = lambda a: jnp.take_along_axis(a, jnp.maximum(run, 0), axis=1)  # noqa: E731
     met = run >= 0

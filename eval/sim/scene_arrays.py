@@ -34,6 +34,7 @@ class SceneArrays:
       wall_height: f32[S].
       band_instance: i32[S, L, H, W], object instance per band (0 none).
       band_lo, band_hi: f32[S, L, H, W], the bands' bottom and top heights.
+      solid_top: f32[S], the highest band top of each scene (0 without objects).
       instance_category: i32[S, M], category id per instance id (0 for none and padding).
       navigable: bool[S, H, W], where the agent's centre may be.
       origin: f32[S, 2], each scene's grid origin (x0, y0).
@@ -47,6 +48,7 @@ class SceneArrays:
     band_instance: jax.Array
     band_lo: jax.Array
     band_hi: jax.Array
+    solid_top: jax.Array
     instance_category: jax.Array
     navigable: jax.Array
     origin: jax.Array
@@ -109,6 +111,7 @@ def stack_scenes(scenes: list[Scene], shape: tuple[int, int] | None = None) -> S
         band_instance=stack(lambda s: s.band_instance, np.int32, (L, H, W)),
         band_lo=stack(lambda s: s.band_lo, np.float32, (L, H, W)),
         band_hi=stack(lambda s: s.band_hi, np.float32, (L, H, W)),
+        solid_top=jnp.asarray([float(np.max(s.band_hi, initial=0.0)) for s in scenes], jnp.float32),
         instance_category=stack(lambda s: s.object_categories(), np.int32, (M,)),
         navigable=stack(lambda s: s.navigable, bool),
         origin=jnp.asarray([s.grid.origin for s in scenes], jnp.float32),
