@@ -92,6 +92,31 @@ def window_exit(path: jnp.ndarray, center: jnp.ndarray, radius: jnp.ndarray) -> 
     return path[idx]
 
 
+def projected_target(field: jnp.ndarray, start: jnp.ndarray, radius: jnp.ndarray,
+                     num_steps: int) -> jnp.ndarray:
+    """``i32[2]``: ``window_exit(descent_path(field, start, num_steps), start, radius)`` without
+    the whole path: the descent stops at its first cell ``radius`` (Chebyshev, cells) or more from
+    ``start``, or where it stops moving, so it takes about ``radius`` steps, not ``num_steps``."""
+    h, w = field.shape
+    f = jnp.where(jnp.isfinite(field), field, _BIG)
+    padded = jnp.pad(f, 1, constant_values=_BIG)
+    start = jnp.clip(jnp.asarray(start, jnp.int32), 0, jnp.array([h - 1, w - 1]))
+
+    def going(state):
+        k, cell, moved = state
+        return (k < num_steps) & moved & (jnp.max(jnp.abs(cell - start)) < radius)
+
+    def step(state):
+        k, cell, _ = state
+        nb = cell[None, :] + NEIGHBOURS  # [8, 2]
+        vals = padded[nb[:, 0] + 1, nb[:, 1] + 1]
+        best = jnp.argmin(vals)
+        move = vals[best] < padded[cell[0] + 1, cell[1] + 1]
+        return k + 1, jnp.where(move, nb[best], cell), move
+
+    return jax.lax.while_loop(going, step, (0, start, jnp.bool_(True)))[1]
+
+
 def crop_window(grid_map: jnp.ndarray, center: jnp.ndarray, half: int, fill) -> jnp.ndarray:
     """``[2*half+1, 2*half+1]`` window of ``grid_map [H, W]`` centred on cell ``center``;
     cells outside the map read ``fill``."""
@@ -168,6 +193,7 @@ def plan_step(
     camera: CameraView | None = None,
     *,
     window_cells: int = 40,
+    solve_cells: int | None = None,
     path_steps: int = 160,
 ) -> StepPlan:
     """One low-level step: projected target, local solve, short-term goal, action, safety check.
@@ -181,6 +207,10 @@ def plan_step(
       grid: the static :class:`GridSpec`.
       camera: optional :class:`CameraView` of the current frame for the floor-mask safety check.
       window_cells: static half side of the local window in cells (its size is a shape).
+      solve_cells: static half side, at most ``window_cells``, of the window's centre where the
+        local solve runs (the rest only slows the front near obstacles); ``window_radius`` is
+        clipped to it. None: ``window_cells``. A solve on the centre equals one on the whole window,
+        whose cells beyond ``window_radius`` are closed, and costs less.
       path_steps: static bound on the descent path's length in cells.
 
     Returns:
@@ -189,22 +219,23 @@ def plan_step(
     pose = jnp.asarray(pose, jnp.float32)
     c = grid.cell_size
     agent = grid.clip_cell(grid.world_to_cell(pose[:2]))
-    radius = jnp.clip(jnp.round(params.window_radius / c), 1, window_cells).astype(jnp.int32)
-
-    path = descent_path(global_field, agent, path_steps)
-    target = window_exit(path, agent, radius)  # [2] global cell
+    n = window_cells if solve_cells is None else min(solve_cells, window_cells)
+    radius = jnp.clip(jnp.round(params.window_radius / c), 1, n).astype(jnp.int32)
+    target = projected_target(global_field, agent, radius, path_steps)  # [2] global cell
 
     local_obstacle = crop_window(obstacle, agent, window_cells, True)
-    r = jnp.arange(2 * window_cells + 1) - window_cells
-    inside = jnp.maximum(jnp.abs(r)[:, None], jnp.abs(r)[None, :]) <= radius
-    target_local = target - agent + window_cells
-    sources = jnp.zeros_like(local_obstacle).at[target_local[0], target_local[1]].set(True)
     speed = hazard_speed(distance_transform(local_obstacle, c), params)
+    inner = slice(window_cells - n, window_cells + n + 1)
+    local_obstacle, speed = local_obstacle[inner, inner], speed[inner, inner]
+    r = jnp.arange(2 * n + 1) - n
+    inside = jnp.maximum(jnp.abs(r)[:, None], jnp.abs(r)[None, :]) <= radius
+    target_local = target - agent + n
+    sources = jnp.zeros_like(local_obstacle).at[target_local[0], target_local[1]].set(True)
     local_field = eikonal_distance(inside & ~local_obstacle, sources, c, speed)
 
     lookahead = jnp.maximum(params.stg_lookahead / c, 1.0)
     stg_local, reachable = short_term_goal(local_field, lookahead)
-    stg_world = grid.cell_to_world(stg_local - window_cells + agent)
+    stg_world = grid.cell_to_world(stg_local - n + agent)
     target_world = grid.cell_to_world(target)
     # Unreachable inside the window: head for the projected target and let the map update.
     stg_world = jnp.where(reachable, stg_world, target_world)

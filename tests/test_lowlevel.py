@@ -133,6 +133,34 @@ def test_planning_step_matches_reference_on_houses(house_maps, synthetic_maps):
     assert agree / total >= 0.95, f"{agree}/{total} actions agree"
 
 
+def test_projected_target_and_the_inner_solve_equal_the_full_computation(house_maps):
+    """``projected_target`` equals ``window_exit`` of the whole descent path, and a step whose
+    local solve runs on the window's centre (``solve_cells``) equals one on the whole window,
+    bit for bit, from poses along paths in real houses."""
+    rng = np.random.default_rng(3)
+    checked = 0
+    for m in house_maps:
+        full = jax.jit(functools.partial(mj.plan_step, grid=m.grid, window_cells=40))
+        inner = jax.jit(functools.partial(mj.plan_step, grid=m.grid, window_cells=40, solve_cells=30))
+        stage = mj.plan_stage(m.obstacle, m.unknown, entities_for(m, rng), m.pose,
+                              float(m.pose[2]), P, m.grid)
+        start = m.grid.world_to_cell(m.pose[:2])
+        path = np.asarray(mj.descent_path(stage.field, start, 200))
+        for radius in (1, 7, 30):
+            want = mj.window_exit(path, jnp.asarray(path[0]), radius)
+            got = mj.projected_target(stage.field, start, radius, 200)
+            np.testing.assert_array_equal(got, want)
+        for k in range(0, 200, 40):
+            pose = np.array([*np.asarray(m.grid.cell_to_world(path[k])), rng.uniform(-np.pi, np.pi)],
+                            np.float32)
+            a = full(m.obstacle, stage.field, stage.goal, pose, P)
+            b = inner(m.obstacle, stage.field, stage.goal, pose, P)
+            for name, x, y in zip(a._fields, a, b):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=f"{m.name} {name}")
+            checked += 1
+    assert checked >= 5
+
+
 def test_goal_outside_the_map_and_unreachable_goal_are_defined(synthetic_maps):
     m = synthetic_maps[0]
     step = jax.jit(functools.partial(mj.plan_step, grid=m.grid))

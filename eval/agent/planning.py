@@ -19,6 +19,7 @@ Legend: ``B`` batch slots, ``E`` episodes planned together, ``H, W`` map, ``N`` 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -125,13 +126,15 @@ class Planner:
         grid = self.grid
 
         window = GridSpec((2 * _STEP_HALF + 1,) * 2, cell_size, (0.0, 0.0))
+        # the local solve needs only the window_radius around the agent
+        solve = min(STEP_WINDOW, math.ceil(float(params.window_radius) / cell_size))
+        kw = dict(window_cells=STEP_WINDOW, solve_cells=solve)
 
         def step_one(obstacle, field, goal, pose, camera):
-            return plan_step(obstacle, field, goal, pose, params, window, camera,
-                             window_cells=STEP_WINDOW)
+            return plan_step(obstacle, field, goal, pose, params, window, camera, **kw)
 
         def step_blind(obstacle, field, goal, pose):
-            return plan_step(obstacle, field, goal, pose, params, window, window_cells=STEP_WINDOW)
+            return plan_step(obstacle, field, goal, pose, params, window, **kw)
 
         self._params, self._strategy = params, strategy
         self._vectorised = resolve_strategy(strategy) == "vmap"
