@@ -12,7 +12,9 @@ from eval.episodes import sample_episodes
 from eval.scenes.procedural import generate_house
 from eval.scheduler import episode_seed
 from eval.sim import stack_scenes
+from perception import gssl as G
 from perception.backends import make_backends
+from perception.occupancy import inflate
 from perception.reasoning import DIRECTION_OFFSETS, SimulatedJudge, make_reasoner
 
 
@@ -213,3 +215,30 @@ def test_entities_from_an_earlier_stage_are_the_explored_ones(house, memory):
         assert 0 < explored <= first
     else:
         assert explored == 0
+
+
+@pytest.mark.parametrize("door", [0.3, 0.0])
+def test_a_stage_cut_off_by_the_inflation_plans_on_the_uninflated_map(house, door):
+    # a wall across the map at x = 3 m with a 0.3 m door: the agent's radius inflation closes the
+    # door, so the field to a g_mid beyond it misses the agent; without the inflation it passes.
+    # A wall without a door stays cut off either way, and the inflated map is kept.
+    agent = _agent(house)
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    H, W = agent.shape
+    c = agent.cell
+    occupied = np.zeros((H, W), bool)
+    occupied[:, int(3.0 / c)] = True
+    occupied[40:40 + int(round(door / c)), int(3.0 / c)] = False
+    inflated = inflate(torch.from_numpy(occupied)[None], 0.18, c)[0].numpy()
+    agent.occupied[0], agent.obstacle[0], agent.unknown[0] = occupied, inflated, False
+    y = (40 + 3) * c
+    pose = np.array([[2.0, y, 0.0]], np.float32)
+    goal = np.array([[4.0, y]], np.float32)
+    args = (G.to_entities(agent.perception.gssl, 8), pose, np.zeros(1, np.float32),
+            np.zeros(1, np.float32), goal, np.ones(1, bool))
+    goals, has_goal, fields = agent.planner.stage(agent.obstacle[[0]], agent.unknown[[0]], *args)
+    assert not agent._reaches(fields[0], pose[0])
+    agent._uninflated_where_cut_off([0], *args, goals, has_goal, fields)
+    assert agent._reaches(fields[0], pose[0]) == (door > 0)
+    np.testing.assert_array_equal(agent.obstacle[0], occupied if door > 0 else inflated)
+    np.testing.assert_allclose(goals[0], goal[0], atol=c)

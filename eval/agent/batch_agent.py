@@ -435,6 +435,8 @@ class BatchAgent:
         goals, has_goal, fields = self.planner.stage(self.obstacle[rows], self.unknown[rows],
                                                      entities, poses, headings, explore, goal,
                                                      use_goal)
+        self._uninflated_where_cut_off(rows, entities, poses, headings, explore, goal, use_goal,
+                                       goals, has_goal, fields)
         self.field[rows] = fields
         for k, b in enumerate(rows):
             s = self.slots[b]
@@ -448,6 +450,33 @@ class BatchAgent:
             if s.want_snapshot and s.snapshot is None:
                 s.snapshot = self._snapshot(b, k, entities, poses[k], headings[k], explore[k],
                                             goal[k], use_goal[k])
+
+    def _uninflated_where_cut_off(self, rows, entities, poses, headings, explore, goal, use_goal,
+                                  goals, has_goal, fields) -> None:
+        """Re-plan, on the map without the agent-radius inflation (seen obstacles and collisions
+        only), the stages whose field does not reach the agent: the inflation of a few noisy
+        points can close a doorway the agent came through, cutting it off from g_mid, and the
+        steps would then push into the wall. Such a slot steps on that map until its next stage.
+        ``goals``, ``has_goal`` and ``fields`` [E, ...] are updated in place."""
+        cut = [k for k in range(len(rows)) if not self._reaches(fields[k], poses[k])]
+        if not cut:
+            return
+        picked = [rows[k] for k in cut]
+        relaxed = self.occupied[picked] | self.collision[picked]
+        ents = jax.tree_util.tree_map(lambda x: np.asarray(x)[cut], entities)
+        g, h, f = self.planner.stage(relaxed, self.unknown[picked], ents, poses[cut], headings[cut],
+                                     explore[cut], goal[cut], use_goal[cut])
+        for n, k in enumerate(cut):
+            if self._reaches(f[n], poses[k]):
+                goals[k], has_goal[k], fields[k] = g[n], h[n], f[n]
+                self.obstacle[rows[k]] = relaxed[n]
+
+    def _reaches(self, field: np.ndarray, pose: np.ndarray) -> bool:
+        """Whether ``field`` [H, W] is finite at the agent's cell or one beside it (the descent
+        starts from any of them)."""
+        H, W = self.shape
+        i, j = int(pose[1] / self.cell), int(pose[0] / self.cell)
+        return bool(np.isfinite(field[max(i - 1, 0):min(i + 2, H), max(j - 1, 0):min(j + 2, W)]).any())
 
     def _keeps_goal(self, b: int, s: _Slot) -> bool:
         """Whether an explore stage that ran out of steps on its way to g_mid keeps that g_mid
