@@ -84,6 +84,7 @@ agent:
   judge_frames: 8            # the judge looks at the agent's latest frames (approach and turns)
   keep_goal_stages: 2        # an explore stage out of steps before g_mid keeps it (stages in a row)
   keep_goal_unknown: 1.0     # while g_mid is free with unknown cells this close (m)
+  blocked_steps: 2           # steps in a row the local plan is blocked (unreachable, not floor): a new stage
   stuck_steps: 12            # no stuck_distance of progress in this many steps: recovery
   stuck_distance: 0.3
   recovery_steps: 6

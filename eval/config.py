@@ -389,6 +389,7 @@ _AT_LEAST_1 = ("run.num_scenes", "run.episodes", "run.batch_size", "run.checkpoi
                "agent.stuck_steps", "agent.planner_entities", "perception.occupancy_stride",
                "perception.gssl_capacity")
 _AT_LEAST_0 = ("agent.scan_turns", "agent.min_stage_steps", "agent.recovery_steps",
+               "agent.blocked_steps",
                "agent.value_map_snapshots", "agent.trajectory_samples", "reasoning.chat.retries",
                "perception.min_baseline", "agent.collision_radius")
 _POSITIVE = ("agent.judge_radius", "agent.stuck_distance",

@@ -217,11 +217,12 @@ def test_entities_from_an_earlier_stage_are_the_explored_ones(house, memory):
         assert explored == 0
 
 
-@pytest.mark.parametrize("door", [0.3, 0.0])
-def test_a_stage_cut_off_by_the_inflation_plans_on_the_uninflated_map(house, door):
+@pytest.mark.parametrize("door,collided", [(0.3, False), (0.3, True), (0.0, False)])
+def test_a_stage_cut_off_by_the_inflation_plans_on_the_uninflated_map(house, door, collided):
     # a wall across the map at x = 3 m with a 0.3 m door: the agent's radius inflation closes the
-    # door, so the field to a g_mid beyond it misses the agent; without the inflation it passes.
-    # A wall without a door stays cut off either way, and the inflated map is kept.
+    # door, so the field to a g_mid beyond it misses the agent; without the inflation it passes,
+    # and a collision marked in the door is dropped too. A wall without a door stays cut off
+    # either way, and the inflated map is kept.
     agent = _agent(house)
     agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
     H, W = agent.shape
@@ -231,6 +232,7 @@ def test_a_stage_cut_off_by_the_inflation_plans_on_the_uninflated_map(house, doo
     occupied[40:40 + int(round(door / c)), int(3.0 / c)] = False
     inflated = inflate(torch.from_numpy(occupied)[None], 0.18, c)[0].numpy()
     agent.occupied[0], agent.obstacle[0], agent.unknown[0] = occupied, inflated, False
+    agent.collision[0, 38:50, int(3.0 / c) - 2:int(3.0 / c) + 3] = collided
     y = (40 + 3) * c
     pose = np.array([[2.0, y, 0.0]], np.float32)
     goal = np.array([[4.0, y]], np.float32)
@@ -242,3 +244,37 @@ def test_a_stage_cut_off_by_the_inflation_plans_on_the_uninflated_map(house, doo
     assert agent._reaches(fields[0], pose[0]) == (door > 0)
     np.testing.assert_array_equal(agent.obstacle[0], occupied if door > 0 else inflated)
     np.testing.assert_allclose(goals[0], goal[0], atol=c)
+
+
+@pytest.mark.parametrize("blocked_steps", [2, 0])
+def test_a_blocked_local_plan_ends_the_stage(house, blocked_steps):
+    # steps whose local solve cannot reach the projected target end the stage after
+    # blocked_steps of them (the global field predates what blocked it); 0 never does
+    agent = _agent(house, AgentSettings(blocked_steps=blocked_steps))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    plan = agent.planner.step
+    agent.planner.step = lambda *a: plan(*a)._replace(local_reachable=np.zeros(1, bool))
+    s = agent.slots[0]
+    while s.phase != NAVIGATE or s.needs_stage:
+        agent.step()
+    lengths = []
+    for _ in range(6):
+        agent.step()
+        lengths.append(s.stage_steps)
+    assert max(lengths) <= 2 if blocked_steps else max(lengths) >= 4, lengths
+
+
+def test_a_collision_that_closes_g_mid_ends_the_stage(house):
+    agent = _agent(house)
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    s = agent.slots[0]
+    while s.phase != NAVIGATE or s.needs_stage:
+        agent.step()
+    pose = agent._local(np.asarray(agent.sim.pose, np.float32))[0]
+    ahead = pose[:2] + 0.3 * np.array([math.cos(pose[2]), math.sin(pose[2])])
+    for goal, ends in ((ahead, True), (pose[:2] - 2.0 * (ahead - pose[:2]), False)):
+        agent.goal[0], s.needs_stage, s.stage_steps = goal, False, 0
+        agent.collision[0] = agent.obstacle[0] = False
+        agent.sim.collided[0] = True  # the last forward step was refused
+        agent._after_step(np.array([1]))
+        assert s.needs_stage == ends

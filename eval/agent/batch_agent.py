@@ -97,6 +97,7 @@ class _Slot:
     judge_turns: int = 0
     judge_steps: int = 0
     judge_attempts: int = 0
+    blocked: int = 0  # steps in a row the local plan was blocked
     stuck_from: np.ndarray | None = None
     stuck_count: int = 0
     recovery_turn: int = TURN_LEFT
@@ -152,6 +153,7 @@ class BatchAgent:
         self.field = np.full((B, H, W), np.inf, np.float32)
         self.goal = np.zeros((B, 2), np.float32)
         self.obs = None  # the latest frame of every slot (numpy)
+        self._blocked_plan = np.zeros(B, bool)  # this step's plan could not reach or saw no floor
         self._goal_fields: dict[tuple[int, str], np.ndarray] = {}
         arrays_, cam, cfg = arrays, self.camera, self.sim_config
 
@@ -212,9 +214,11 @@ class BatchAgent:
         poses = np.asarray(self.sim.pose, np.float32)
         local = self._local(poses)
         plan = None
+        self._blocked_plan = np.zeros(self.B, bool)
         if any(s is not None and s.phase == NAVIGATE for s in self.slots):
             plan = self.planner.step(self.obstacle, self.field, self.goal, local, self._camera())
             plan_action = np.asarray(plan.action)
+            self._blocked_plan = ~(np.asarray(plan.local_reachable) & np.asarray(plan.floor_ok))
         actions = np.full(self.B, STOP, np.int32)
         for b, s in enumerate(self.slots):
             if s is not None:
@@ -334,6 +338,8 @@ class BatchAgent:
                 self._mark_collision(b, local[b])
             if s.phase != NAVIGATE:
                 continue
+            if collided[b] and self._blocked(b, self.goal[b]):
+                s.needs_stage = True  # the collision closed g_mid: the steps would push into it
             s.stage_steps += 1
             gap = float(np.hypot(*(local[b, :2] - self.goal[b])))
             entering = s.goal_far and gap <= float(cfg.params.replan_radius)
@@ -342,6 +348,9 @@ class BatchAgent:
             elif s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b]):
                 # still on its way to g_mid (in explore mode, to a goal it may keep)
                 s.needs_stage, s.unfinished = True, s.mode == "explore"
+            s.blocked = s.blocked + 1 if self._blocked_plan[b] else 0
+            if cfg.blocked_steps and s.blocked >= cfg.blocked_steps:
+                s.needs_stage, s.blocked = True, 0
             if cfg.replan_every_step:
                 s.needs_stage = True
             self._check_stuck(b, s, local[b])
@@ -362,6 +371,12 @@ class BatchAgent:
             s.phase, s.todo = RECOVER, cfg.recovery_steps
             s.recovery_turn = TURN_LEFT if s.rng.random() < 0.5 else TURN_RIGHT
             s.needs_stage, s.unfinished = False, False
+
+    def _blocked(self, b: int, point: np.ndarray) -> bool:
+        """Whether the map-frame ``point`` lies on an obstacle cell of slot ``b``'s planner map."""
+        H, W = self.shape
+        i, j = int(point[1] / self.cell), int(point[0] / self.cell)
+        return bool(0 <= i < H and 0 <= j < W and self.obstacle[b, i, j])
 
     def _mark_collision(self, b: int, pose: np.ndarray) -> None:
         """Mark where the agent tried to go as an obstacle in its own map (the robot felt it)."""
@@ -453,23 +468,26 @@ class BatchAgent:
 
     def _uninflated_where_cut_off(self, rows, entities, poses, headings, explore, goal, use_goal,
                                   goals, has_goal, fields) -> None:
-        """Re-plan, on the map without the agent-radius inflation (seen obstacles and collisions
-        only), the stages whose field does not reach the agent: the inflation of a few noisy
-        points can close a doorway the agent came through, cutting it off from g_mid, and the
-        steps would then push into the wall. Such a slot steps on that map until its next stage.
-        ``goals``, ``has_goal`` and ``fields`` [E, ...] are updated in place."""
-        cut = [k for k in range(len(rows)) if not self._reaches(fields[k], poses[k])]
-        if not cut:
-            return
-        picked = [rows[k] for k in cut]
-        relaxed = self.occupied[picked] | self.collision[picked]
-        ents = jax.tree_util.tree_map(lambda x: np.asarray(x)[cut], entities)
-        g, h, f = self.planner.stage(relaxed, self.unknown[picked], ents, poses[cut], headings[cut],
-                                     explore[cut], goal[cut], use_goal[cut])
-        for n, k in enumerate(cut):
-            if self._reaches(f[n], poses[k]):
-                goals[k], has_goal[k], fields[k] = g[n], h[n], f[n]
-                self.obstacle[rows[k]] = relaxed[n]
+        """Re-plan the stages whose field does not reach the agent on its map without the
+        agent-radius inflation (seen obstacles and collisions), then, if still cut off, without
+        the collisions too: the inflation of a few noisy points can close a doorway the agent came
+        through, and collisions in several directions can ring it in, cutting it off from g_mid;
+        the steps would then push into the walls. Such a slot steps on the map that reaches it
+        until its next stage. ``goals``, ``has_goal`` and ``fields`` [E, ...] are updated in
+        place."""
+        for relax in (lambda b: self.occupied[b] | self.collision[b], lambda b: self.occupied[b]):
+            cut = [k for k in range(len(rows)) if not self._reaches(fields[k], poses[k])]
+            if not cut:
+                return
+            relaxed = np.stack([relax(rows[k]) for k in cut])
+            ents = jax.tree_util.tree_map(lambda x: np.asarray(x)[cut], entities)
+            g, h, f = self.planner.stage(relaxed, self.unknown[[rows[k] for k in cut]], ents,
+                                         poses[cut], headings[cut], explore[cut], goal[cut],
+                                         use_goal[cut])
+            for n, k in enumerate(cut):
+                if self._reaches(f[n], poses[k]):
+                    goals[k], has_goal[k], fields[k] = g[n], h[n], f[n]
+                    self.obstacle[rows[k]] = relaxed[n]
 
     def _reaches(self, field: np.ndarray, pose: np.ndarray) -> bool:
         """Whether ``field`` [H, W] is finite at the agent's cell or one beside it (the descent

@@ -34,6 +34,10 @@ class AgentSettings:
       keep_goal_stages, keep_goal_unknown: an explore stage that ran out of steps before g_mid
         keeps that g_mid for the next stage (at most ``keep_goal_stages`` stages in a row; 0:
         never) while it is free and has unknown cells within ``keep_goal_unknown`` metres.
+      blocked_steps: steps in a row whose local solve cannot reach the projected target, or whose
+        short-term goal is not floor in the frame, after which the stage ends: the global field
+        predates the collisions that closed its way, and the map learns what the frames show only
+        at a stage's end; 0: never.
       stuck_steps: steps without ``stuck_distance`` of progress after which recovery starts.
       stuck_distance: metres.
       recovery_steps: scripted steps of a recovery (a turn away, then forward).
@@ -62,6 +66,7 @@ class AgentSettings:
     judge_frames: int = 8
     keep_goal_stages: int = 2
     keep_goal_unknown: float = 1.0
+    blocked_steps: int = 2
     stuck_steps: int = 12
     stuck_distance: float = 0.3
     recovery_steps: int = 6
