@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import mvpnav_jax as mj
-from eval.agent.planning import STEP_WINDOW, Planner, step_windows
+from eval.agent.planning import STEP_WINDOW, Planner, clear_footprint, step_windows
 
 P = mj.PlannerParams()
 
@@ -80,3 +80,26 @@ def test_step_windows_fill_off_the_map():
     assert o[0, :2].all() and o[0, :, 0].all() and np.isinf(f[0, :2]).all()
     assert o[0, 2, 1] and not o[0, 2, 2]  # the map's obstacle at (0, 0)
     np.testing.assert_array_equal(f[0, 2:, 1:], field[0, :5, :6])
+
+
+def test_the_agents_footprint_is_free_in_its_plans():
+    # an agent 0.1 m from a wall stands inside the wall's 0.18 m inflation: without its
+    # footprint cleared no field reaches it and its projected target is its own cell
+    c = 0.05
+    obstacle = np.zeros((1, 60, 80), bool)
+    obstacle[0, :, 40:] = True  # the inflated wall: free is x < 2.0 m
+    pose = np.array([[2.05, 1.5, 0.0]], np.float32)  # inside the inflation, facing the wall
+    cleared = clear_footprint(obstacle, pose, 0.18, c)
+    assert not cleared[0, 30, 41] and cleared[0, 30, 45] and not cleared[0, 20:40, :40].any()
+    np.testing.assert_array_equal(cleared[0, :20], obstacle[0, :20])
+    goal = np.array([[0.5, 1.5]], np.float32)
+    for footprint, reaches in ((0.18, True), (0.0, False)):
+        planner = Planner((60, 80), c, P, 1, floor_check=False, footprint=footprint)
+        entities = jax.tree_util.tree_map(lambda x: x[None], mj.Entities.empty(2))
+        _, _, field = planner.stage(obstacle, np.zeros_like(obstacle), entities, pose,
+                                    np.zeros(1, np.float32), np.ones(1, np.float32), goal,
+                                    np.ones(1, bool))
+        assert bool(np.isfinite(field[0, 30, 41])) == reaches
+        plan = planner.step(obstacle, field, goal, pose, None)
+        moved = np.hypot(*(np.asarray(plan.projected_target[0]) - pose[0, :2])) > 0.5
+        assert moved == reaches

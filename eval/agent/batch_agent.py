@@ -133,7 +133,8 @@ class BatchAgent:
         self.shape = arrays.shape
         H, W = self.shape
         self.planner = Planner(self.shape, self.cell, settings.params, B,
-                               floor_check=settings.semantic_reprojection)
+                               floor_check=settings.semantic_reprojection,
+                               footprint=settings.protocol.agent_radius)
         self.corner = np.array(arrays.origin, np.float32)  # [S, 2] each scene's map corner
         self.slots: list[_Slot | None] = [None] * B
         # host arrays, as the maps: each step's inputs are uncommitted, so the simulator and the

@@ -29,7 +29,7 @@ from mvpnav_jax import (CameraView, Entities, GridSpec, PlannerParams, StagePlan
                         plan_stage, plan_step, resolve_strategy)
 
 __all__ = ["Planner", "bucket_size", "crop_box", "step_windows", "CROP_STEP", "CROP_MARGIN",
-           "STEP_WINDOW"]
+           "STEP_WINDOW", "clear_footprint"]
 
 CROP_STEP = 128  # crop sides are multiples of this (or the map's side)
 CROP_MARGIN = 1.0  # metres around the explored cells, the agent and the approach point
@@ -77,6 +77,26 @@ def crop_box(known: np.ndarray, points: np.ndarray, cell_size: float
     return i0, j0, h, w
 
 
+def clear_footprint(obstacle: np.ndarray, pose: np.ndarray, radius: float, cell_size: float
+                    ) -> np.ndarray:
+    """A copy of ``obstacle`` bool[E, h, w] with the cells whose centres lie within ``radius``
+    metres of each agent's (x, y) ``pose`` f32[E, >= 2] (the maps' frame) free: the agent's own
+    footprint is free, and a centre near a wall falls inside the inflation, where no field
+    reaches it (SemExp clears it alike)."""
+    out = obstacle.copy()
+    n = int(np.ceil(radius / cell_size)) + 1
+    for e in range(len(out)):
+        ci, cj = int(pose[e, 1] / cell_size), int(pose[e, 0] / cell_size)
+        i0, i1 = max(ci - n, 0), min(ci + n + 1, out.shape[1])
+        j0, j1 = max(cj - n, 0), min(cj + n + 1, out.shape[2])
+        if i0 >= i1 or j0 >= j1:  # off the map (a free slot's pose)
+            continue
+        ii, jj = np.mgrid[i0:i1, j0:j1]
+        near = np.hypot((jj + 0.5) * cell_size - pose[e, 0], (ii + 0.5) * cell_size - pose[e, 1])
+        out[e, i0:i1, j0:j1] &= near > radius
+    return out
+
+
 def step_windows(obstacle: np.ndarray, field: np.ndarray, pose: np.ndarray, cell_size: float,
                  half: int = _STEP_HALF) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ``[B, 2 half + 1, 2 half + 1]`` windows of the maps around each agent's cell.
@@ -116,11 +136,15 @@ class Planner:
       batch_size: B.
       floor_check: whether steps run the floor-mask safety check (the semantic re-projection).
       strategy: ``mvpnav_jax.batched``'s.
+      footprint: metres around the agent whose cells count as free in every plan
+        (``clear_footprint``); 0: none.
     """
 
     def __init__(self, shape: tuple[int, int], cell_size: float, params: PlannerParams,
-                 batch_size: int, floor_check: bool = True, strategy: str = "auto"):
+                 batch_size: int, floor_check: bool = True, strategy: str = "auto",
+                 footprint: float = 0.0):
         self.grid = GridSpec(tuple(shape), cell_size, (0.0, 0.0))
+        self.footprint = footprint
         self.batch_size = batch_size
         self.floor_check = floor_check
         grid = self.grid
@@ -171,6 +195,8 @@ class Planner:
         entities = jax.tree_util.tree_map(np.asarray, entities)
         n = len(pose)
         c = self.grid.cell_size
+        if self.footprint > 0:
+            obstacle = clear_footprint(obstacle, pose, self.footprint, c)
         boxes = [crop_box(~unknown[k], np.stack([pose[k, :2], goal[k]])[[True, use_goal[k]]], c)
                  for k in range(n)]
         out_goal = np.zeros((n, 2), np.float32)
@@ -222,6 +248,8 @@ class Planner:
                                                self.grid.cell_size)
         local_pose = pose.copy()
         local_pose[:, :2] -= offset
+        if self.footprint > 0:
+            obstacle = clear_footprint(obstacle, local_pose, self.footprint, self.grid.cell_size)
         args = (obstacle, field, np.asarray(goal, np.float32) - offset, local_pose)
         if self.floor_check:
             # p_cam = R (p_window + offset) + t
