@@ -278,3 +278,19 @@ def test_a_collision_that_closes_g_mid_ends_the_stage(house):
         agent.sim.collided[0] = True  # the last forward step was refused
         agent._after_step(np.array([1]))
         assert s.needs_stage == ends
+
+
+def test_a_free_slot_is_not_rendered(house):
+    # under lax.map the renderer skips the slots whose episode is over (their frame is blank);
+    # a busy slot's frame is the renderer's
+    from eval.sim import render
+    from mvpnav_jax import resolve_strategy
+
+    agent = _agent(house, batch_size=2)
+    agent.start(1, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    agent.step()
+    if resolve_strategy() != "vmap":  # under vmap a cond would render anyway
+        assert not agent.obs.depth[0].any() and not agent.obs.rgb[0].any()
+    frame = render(house[1], 0, np.asarray(agent.sim.pose[1]), agent.camera)
+    np.testing.assert_array_equal(agent.obs.depth[1], np.asarray(frame.depth))
+    np.testing.assert_array_equal(agent.obs.rgb[1], np.asarray(frame.rgb))

@@ -36,7 +36,8 @@ from eval.metrics import distance_to_goal_host, metrics_from_distance
 from eval.scenes import Scene
 from eval.scenes.vocabulary import CATEGORIES, category_id
 from eval.sim import CameraConfig, SceneArrays, SimState, render, reset, step
-from mvpnav_jax import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView, batched
+from mvpnav_jax import (MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView, batched,
+                        resolve_strategy)
 from perception import gssl as G
 from perception import occupancy
 from perception.backends import RenderedStage
@@ -160,7 +161,14 @@ class BatchAgent:
 
         def advance(state: SimState, action):
             state = step(arrays_, state, action, cfg)
-            return state, render(arrays_, state.scene, state.pose, cam)
+            frame = lambda: render(arrays_, state.scene, state.pose, cam)  # noqa: E731
+            if mapped:  # an episode over (a free slot's too) needs no frame: blank, not rendered
+                blank = lambda: jax.tree_util.tree_map(  # noqa: E731
+                    lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(frame))
+                return state, jax.lax.cond(state.done, blank, frame)
+            return state, frame()  # under vmap a cond would render anyway
+
+        mapped = resolve_strategy() != "vmap"
 
         # episode by episode on each host device (mvpnav_jax.batched): rendering, most of a
         # step's time, then uses every core
