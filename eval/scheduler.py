@@ -17,6 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
+import threading
 import zlib
 from pathlib import Path
 from typing import Callable, Sequence
@@ -192,11 +194,15 @@ class Scheduler:
     def run(self) -> None:
         """Run every unfinished job. Ctrl-C checkpoints and re-raises, leaving a resumable
         folder."""
-        queue = [k for k in range(len(self.jobs)) if not self.finished[k]]
-        queue.reverse()
+        # the longest first (by geodesic distance), so the run's tail, where slots fall idle,
+        # holds short episodes; results do not depend on the order
+        queue = sorted((k for k in range(len(self.jobs)) if not self.finished[k]),
+                       key=lambda k: (self.jobs[k].episode.geodesic_distance, -k))
         by_key = {job.key: k for k, job in enumerate(self.jobs)}
+        interrupted = _CtrlC()
         try:
             while queue or self.agent.busy:
+                interrupted.check()
                 for slot in self.agent.free_slots():
                     if not queue:
                         break
@@ -215,4 +221,33 @@ class Scheduler:
         except KeyboardInterrupt:
             self.files.save_state(self.finished, self.written)
             raise
+        finally:
+            interrupted.restore()
         self.files.save_state(self.finished, self.written)
+
+
+class _CtrlC:
+    """Ctrl-C (SIGINT) as a flag the run checks between steps: a KeyboardInterrupt raised
+    inside a garbage-collection callback (JAX registers one) is printed and dropped, and the run
+    would go on; a second Ctrl-C raises at once. Left alone where SIGINT is ignored (a background
+    job) or outside the main thread."""
+
+    def __init__(self):
+        self.pressed = False
+        self.previous = None
+        if threading.current_thread() is threading.main_thread() \
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self.previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.pressed:
+            raise KeyboardInterrupt
+        self.pressed = True
+
+    def check(self) -> None:
+        if self.pressed:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)

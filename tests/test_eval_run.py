@@ -56,6 +56,11 @@ def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_pa
     # three episodes on two slots: a freed slot took the third
     assert len(starts) == 3 and len({slot for slot, _ in starts}) == 2
     assert _by_key(_records(tmp_path)) == _by_key(_records(sequential))
+    # the longest episodes (by geodesic distance) first: the run's tail holds short ones
+    geodesic = {f"{r['scene_id']}/{r['episode_id']}": r["geodesic_distance"]
+                for r in _records(tmp_path)}
+    order = [geodesic[key] for _, key in starts]
+    assert order == sorted(order, reverse=True) and len(set(order)) > 1
     assert summary["num_episodes"] == 3
     for name in ("summary.json", "report.md", "plots/per_category.png", "plots/trajectories.png"):
         assert (tmp_path / name).stat().st_size > 0, name
@@ -216,3 +221,22 @@ def test_ctrl_c_checkpoints_and_leaves_a_resumable_folder(tmp_path):
     assert proc.returncode == 130 and "--resume" in err
     steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
     assert steps and 1 <= max(steps) <= len(_records(out))  # checkpointed what was written
+
+
+def test_ctrl_c_is_a_flag_the_run_checks_between_steps():
+    # a KeyboardInterrupt raised inside a garbage-collection callback is dropped; the run's
+    # handler only sets a flag, which the scheduler checks between steps
+    from eval.scheduler import _CtrlC
+
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        pytest.skip("SIGINT is not Python's default here")
+    ctrl_c = _CtrlC()
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert ctrl_c.pressed
+        with pytest.raises(KeyboardInterrupt):
+            ctrl_c.check()
+    finally:
+        ctrl_c.restore()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
