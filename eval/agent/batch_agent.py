@@ -158,17 +158,17 @@ class BatchAgent:
         self._blocked_plan = np.zeros(B, bool)  # this step's plan could not reach or saw no floor
         self._goal_fields: dict[tuple[int, str], np.ndarray] = {}
         arrays_, cam, cfg = arrays, self.camera, self.sim_config
+        mapped = resolve_strategy() != "vmap"
 
         def advance(state: SimState, action):
             state = step(arrays_, state, action, cfg)
-            frame = lambda: render(arrays_, state.scene, state.pose, cam)  # noqa: E731
+            frame = lambda: render(arrays_, state.scene, state.pose, cam,  # noqa: E731
+                                   early_stop=mapped)
             if mapped:  # an episode over (a free slot's too) needs no frame: blank, not rendered
                 blank = lambda: jax.tree_util.tree_map(  # noqa: E731
                     lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(frame))
                 return state, jax.lax.cond(state.done, blank, frame)
             return state, frame()  # under vmap a cond would render anyway
-
-        mapped = resolve_strategy() != "vmap"
 
         # episode by episode on each host device (mvpnav_jax.batched): rendering, most of a
         # step's time, then uses every core
@@ -503,7 +503,8 @@ class BatchAgent:
         starts from any of them)."""
         H, W = self.shape
         i, j = int(pose[1] / self.cell), int(pose[0] / self.cell)
-        return bool(np.isfinite(field[max(i - 1, 0):min(i + 2, H), max(j - 1, 0):min(j + 2, W)]).any())
+        near = field[max(i - 1, 0):min(i + 2, H), max(j - 1, 0):min(j + 2, W)]
+        return bool(np.isfinite(near).any())
 
     def _keeps_goal(self, b: int, s: _Slot) -> bool:
         """Whether an explore stage that ran out of steps on its way to g_mid keeps that g_mid

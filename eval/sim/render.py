@@ -293,7 +293,27 @@ def _first_reaching(cum, target, pick) -> jax.Array:
     return lo
 
 
-def _collect(arrays: SceneArrays, scene, origin_xy, angle, height: float, n_steps: int) -> _Runs:
+def _walk_until_hidden(walk_chunk, carry, n_steps: int, G: int, slots: int):
+    """``_collect``'s walk, ``_CHUNK`` steps at a time until every walk is hidden (the carry's
+    last field) or ``n_steps`` are covered; the steps not walked hold the counts of the last
+    step walked (they start and end no run). Returns its [N, ...] step outputs, N the steps
+    rounded up to whole chunks."""
+    chunks = -(-n_steps // _CHUNK)
+    N = chunks * _CHUNK
+    steps = (jnp.zeros((N, G), jnp.int32), jnp.zeros((N, G), jnp.int32), jnp.zeros((N, G)),
+             jnp.zeros((N, G), jnp.int32), jnp.zeros((N, slots, G), jnp.int32),
+             jnp.zeros((N, slots, G), jnp.int32))
+    done, _, (i, j, s_in, face, started, ended) = jax.lax.while_loop(
+        lambda state: (state[0] < chunks) & ~jnp.all(state[1][-1]), walk_chunk, (0, carry, steps))
+    walked = (jnp.arange(N) < done * _CHUNK)[:, None, None]
+    last = done * _CHUNK - 1
+    started = jnp.where(walked, started, started[last])
+    ended = jnp.where(walked, ended, ended[last])
+    return i, j, s_in, face, started, ended
+
+
+def _collect(arrays: SceneArrays, scene, origin_xy, angle, height: float, n_steps: int,
+             early_stop: bool = True) -> _Runs:
     """Walk up to ``n_steps`` cells from ``origin_xy`` f32[2] (grid cells from the grid corner)
     along ``angle`` f32[G] and collect the first ``_RUNS`` runs of cells holding the same solid: a
     wall, a lintel of one height, or one object in one band layer.
@@ -301,7 +321,9 @@ def _collect(arrays: SceneArrays, scene, origin_xy, angle, height: float, n_step
     The walks go ``_CHUNK`` cells at a time and stop once every walk has left the grid or entered
     a wall cell that hides all behind it: a wall as high as the tallest object, above the camera at
     ``height``. A ray meets such a wall's side or passes over its top while climbing, above every
-    solid, so the cells behind it change no pixel, and the frames equal a full walk's."""
+    solid, so the cells behind it change no pixel, and the frames equal a full walk's. Under
+    ``vmap`` the loop would run to the batch's slowest walk and its writes would become scatters
+    (twice slower than the full walk): ``early_stop=False`` walks all ``n_steps`` at once."""
     G = angle.shape[0]
     slots = 1 + arrays.band_instance.shape[1]
     dda = _dda(origin_xy, angle, arrays.cell_size)
@@ -328,22 +350,14 @@ def _collect(arrays: SceneArrays, scene, origin_xy, angle, height: float, n_step
                       for a, b in zip(steps, chunk))
         return c + 1, carry, steps
 
-    chunks = -(-n_steps // _CHUNK)
-    N = chunks * _CHUNK
     zero = jnp.zeros((slots, G), jnp.int32)
     carry = (jnp.zeros((2, G), jnp.int32), jnp.zeros(G), jnp.full(G, _X_FACE), jnp.zeros((slots, G)),
              zero, zero, jnp.zeros(G, bool))
-    steps = (jnp.zeros((N, G), jnp.int32), jnp.zeros((N, G), jnp.int32), jnp.zeros((N, G)),
-             jnp.zeros((N, G), jnp.int32), jnp.zeros((N, slots, G), jnp.int32),
-             jnp.zeros((N, slots, G), jnp.int32))
-    done, _, (i, j, s_in, face, started, ended) = jax.lax.while_loop(
-        lambda state: (state[0] < chunks) & ~jnp.all(state[1][-1]), walk_chunk, (0, carry, steps))
-    # the steps not walked start and end no run: hold the counts of the last step walked
-    walked = (jnp.arange(N) < done * _CHUNK)[:, None, None]
-    last = done * _CHUNK - 1
-    started = jnp.where(walked, started, started[last])
-    ended = jnp.where(walked, ended, ended[last])
-    n_steps = N  # the steps' length from here on
+    if early_stop:
+        i, j, s_in, face, started, ended = _walk_until_hidden(walk_chunk, carry, n_steps, G, slots)
+        n_steps = started.shape[0]  # the steps' length from here on
+    else:
+        _, (i, j, s_in, face, started, ended) = jax.lax.scan(advance, carry, None, length=n_steps)
 
     # run r starts at the first step where r + 1 runs have started, in that step's slot that
     # brings the count past r; it ends where its slot has ended as many runs
@@ -371,7 +385,7 @@ def _collect(arrays: SceneArrays, scene, origin_xy, angle, height: float, n_step
     )
 
 
-def _nearest(runs: _Runs, height: float, slope, bound):
+def _nearest(runs: _Runs, height: float, slope, bound, early_stop: bool = True):
     """The nearest run each ray meets before ``bound`` [G, R] metres over the floor; rays rise
     ``slope`` [G, R] metres per metre from ``height``.
 
@@ -392,8 +406,9 @@ def _nearest(runs: _Runs, height: float, slope, bound):
         return (jnp.where(hit, enter, s_best), jnp.where(hit, c, run),
                 jnp.where(hit, side, side_best))
 
-    # the runs come in order along each walk, the missing ones (s0 = inf, never met) last
-    found = jnp.max(jnp.sum(jnp.isfinite(runs.s0), axis=1))
+    # the runs come in order along each walk, the missing ones (s0 = inf, never met) last; under
+    # vmap a loop to a traced count would index by gathers: all runs then
+    found = jnp.max(jnp.sum(jnp.isfinite(runs.s0), axis=1)) if early_stop else s0.shape[1]
     start = (bound, jnp.full(slope.shape, -1, jnp.int32), jnp.zeros(slope.shape, bool))
     s, run, side = jax.lax.fori_loop(0, found, meet, start)
     return s, run, side
@@ -414,14 +429,15 @@ def _floor(arrays: SceneArrays, scene, origin_xy, angle, height: float, slope, r
     return jnp.where(on, dist, jnp.inf)
 
 
-def _cast_columns(arrays, scene, origin_xy, angle, slope, bound, height: float, n_steps: int):
+def _cast_columns(arrays, scene, origin_xy, angle, slope, bound, height: float, n_steps: int,
+                  early_stop: bool = True):
     """Rays sharing a walk per group: ``angle`` f32[G], ``slope`` and ``bound`` f32[G, R].
 
     Returns:
       (s, category, instance, face), each [G, R]; s = bound and category 0 where no solid is met.
     """
-    runs = _collect(arrays, scene, origin_xy, angle, height, n_steps)
-    s, run, side = _nearest(runs, height, slope, bound)
+    runs = _collect(arrays, scene, origin_xy, angle, height, n_steps, early_stop)
+    s, run, side = _nearest(runs, height, slope, bound, early_stop)
     pick = lambda a: jnp.take_along_axis(a, jnp.maximum(run, 0), axis=1)  # noqa: E731
     met = run >= 0
     face = jnp.where(met & side, pick(runs.face), _Z_FACE)
@@ -479,7 +495,8 @@ def _march(arrays, scene, origin_xy, angle, slope, bound, height: float, n_steps
 # ------------------------------------------------------------------------------ frames
 
 
-def _cast(arrays: SceneArrays, scene, pose, turn, speed, slope, camera: CameraConfig, n_steps: int):
+def _cast(arrays: SceneArrays, scene, pose, turn, speed, slope, camera: CameraConfig, n_steps: int,
+          early_stop: bool = True):
     """Cast G groups of R rays sharing a horizontal direction: ``turn`` f32[G] radians from the
     yaw, ``speed`` and ``slope`` f32[G, R] (see ``_ray_table``); R = 1 marches each ray alone.
 
@@ -497,7 +514,7 @@ def _cast(arrays: SceneArrays, scene, pose, turn, speed, slope, camera: CameraCo
         s, category, instance, face = (a[:, None] for a in out)
     else:
         s, category, instance, face = _cast_columns(arrays, scene, origin_xy, angle, slope, bound,
-                                                    height, n_steps)
+                                                    height, n_steps, early_stop)
     on_floor = (category == 0) & jnp.isfinite(floor)
     seen = (category != 0) | on_floor
     depth = jnp.where(seen, s / speed, 0.0)
@@ -514,7 +531,7 @@ def _shade(depth, category, face, camera: CameraConfig) -> jax.Array:
 
 
 def render(arrays: SceneArrays, scene_index, pose,
-           camera: CameraConfig = CameraConfig()) -> Observation:
+           camera: CameraConfig = CameraConfig(), early_stop: bool = True) -> Observation:
     """Render one episode's view (jitted; new poses and scenes do not recompile).
 
     Args:
@@ -522,11 +539,14 @@ def render(arrays: SceneArrays, scene_index, pose,
       scene_index: i32[], which scene.
       pose: f32[3], the agent's (x, y, yaw).
       camera: the camera (static).
+      early_stop: (static) the column walks stop once nothing more can be seen, the same frame
+        faster; pass False under ``vmap``, where the loop would wait for the batch's slowest.
 
     Returns:
       An ``Observation`` of ``[h, w]`` images.
     """
-    return _render(arrays, jnp.asarray(scene_index, jnp.int32), jnp.asarray(pose, jnp.float32), camera)
+    return _render(arrays, jnp.asarray(scene_index, jnp.int32), jnp.asarray(pose, jnp.float32), camera,
+                   early_stop)
 
 
 def render_batch(arrays: SceneArrays, scene_index, poses,
@@ -541,11 +561,13 @@ def render_batch(arrays: SceneArrays, scene_index, poses,
                          camera)
 
 
-@functools.partial(jax.jit, static_argnames="camera")
-def _render(arrays: SceneArrays, scene, pose, camera: CameraConfig) -> Observation:
+@functools.partial(jax.jit, static_argnames=("camera", "early_stop"))
+def _render(arrays: SceneArrays, scene, pose, camera: CameraConfig, early_stop: bool = True
+            ) -> Observation:
     turn, speed, slope = _ray_table(camera)
     n_steps = _walk_steps(camera, arrays.cell_size, float(speed.max()))
-    cast = functools.partial(_cast, arrays, scene, pose, camera=camera, n_steps=n_steps)
+    cast = functools.partial(_cast, arrays, scene, pose, camera=camera, n_steps=n_steps,
+                             early_stop=early_stop)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     if camera.pitch_deg == 0:
         # every pixel of a column shares the column's horizontal direction: one walk per column
@@ -572,7 +594,8 @@ def _render(arrays: SceneArrays, scene, pose, camera: CameraConfig) -> Observati
 
 @functools.partial(jax.jit, static_argnames="camera")
 def _render_batch(arrays: SceneArrays, scenes, poses, camera: CameraConfig) -> Observation:
-    one = lambda sp: _render(arrays, sp[0], sp[1], camera)  # noqa: E731
     if camera.pitch_deg == 0:
-        return jax.vmap(one)((scenes, poses))
+        return jax.vmap(lambda sp: _render(arrays, sp[0], sp[1], camera, early_stop=False))(
+            (scenes, poses))
+    one = lambda sp: _render(arrays, sp[0], sp[1], camera)  # noqa: E731
     return jax.lax.map(one, (scenes, poses))
