@@ -48,7 +48,7 @@ from perception.gssl_json import gssl_json
 from perception.stage import StageBuffer
 
 from .mapping import approach_point, entity_view, frontier_sectors, target_gap, wrap
-from .planning import Planner
+from .planning import Planner, disc_window
 from .settings import AgentSettings
 
 __all__ = ["EpisodeJob", "EpisodeOutcome", "BatchAgent", "SCAN", "NAVIGATE", "JUDGE", "RECOVER"]
@@ -392,19 +392,15 @@ class BatchAgent:
         step_ = self.settings.protocol.forward_step
         ahead = pose[:2] + step_ * np.array([math.cos(pose[2]), math.sin(pose[2])])
         r = self.settings.collision_radius + self.settings.protocol.agent_radius
-        H, W = self.shape
-        n = int(math.ceil(r / self.cell))
-        ci, cj = int(ahead[1] / self.cell), int(ahead[0] / self.cell)
-        i0, i1, j0, j1 = max(ci - n, 0), min(ci + n + 1, H), max(cj - n, 0), min(cj + n + 1, W)
-        if i0 >= i1 or j0 >= j1:
+        disc = disc_window(self.shape, ahead, r, self.cell)
+        if disc is None:
             return
-        ii, jj = np.mgrid[i0:i1, j0:j1]
-        near = np.hypot((jj + 0.5) * self.cell - ahead[0], (ii + 0.5) * self.cell - ahead[1]) <= r
+        window, x, y = disc
+        near = np.hypot(x - ahead[0], y - ahead[1]) <= r
         # never under the agent itself: its own cell stays free so it can turn away
-        here = np.hypot((jj + 0.5) * self.cell - pose[0], (ii + 0.5) * self.cell - pose[1])
-        near &= here > self.settings.protocol.agent_radius
-        self.collision[b, i0:i1, j0:j1] |= near
-        self.obstacle[b, i0:i1, j0:j1] |= near
+        near &= np.hypot(x - pose[0], y - pose[1]) > self.settings.protocol.agent_radius
+        self.collision[b][window] |= near
+        self.obstacle[b][window] |= near
 
     # ------------------------------------------------------------------ stages
 

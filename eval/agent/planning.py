@@ -29,7 +29,7 @@ from mvpnav_jax import (CameraView, Entities, GridSpec, PlannerParams, StagePlan
                         plan_stage, plan_step, resolve_strategy)
 
 __all__ = ["Planner", "bucket_size", "crop_box", "step_windows", "CROP_STEP", "CROP_MARGIN",
-           "STEP_WINDOW", "clear_footprint"]
+           "STEP_WINDOW", "clear_footprint", "disc_window"]
 
 CROP_STEP = 128  # crop sides are multiples of this (or the map's side)
 CROP_MARGIN = 1.0  # metres around the explored cells, the agent and the approach point
@@ -77,6 +77,20 @@ def crop_box(known: np.ndarray, points: np.ndarray, cell_size: float
     return i0, j0, h, w
 
 
+def disc_window(shape: tuple[int, int], center: np.ndarray, radius: float, cell_size: float):
+    """The map window around the disc of ``radius`` metres about ``center`` (x, y), clipped to a
+    map of ``shape`` (H, W): (window, x, y), ``window`` a pair of slices and ``x``, ``y`` the
+    metres of its cell centres [h, w]; None when it lies off the map."""
+    n = int(np.ceil(radius / cell_size)) + 1
+    ci, cj = int(center[1] / cell_size), int(center[0] / cell_size)
+    i0, i1 = max(ci - n, 0), min(ci + n + 1, shape[0])
+    j0, j1 = max(cj - n, 0), min(cj + n + 1, shape[1])
+    if i0 >= i1 or j0 >= j1:
+        return None
+    ii, jj = np.mgrid[i0:i1, j0:j1]
+    return (slice(i0, i1), slice(j0, j1)), (jj + 0.5) * cell_size, (ii + 0.5) * cell_size
+
+
 def clear_footprint(obstacle: np.ndarray, pose: np.ndarray, radius: float, cell_size: float
                     ) -> np.ndarray:
     """A copy of ``obstacle`` bool[E, h, w] with the cells whose centres lie within ``radius``
@@ -84,16 +98,12 @@ def clear_footprint(obstacle: np.ndarray, pose: np.ndarray, radius: float, cell_
     footprint is free, and a centre near a wall falls inside the inflation, where no field
     reaches it (SemExp clears it alike)."""
     out = obstacle.copy()
-    n = int(np.ceil(radius / cell_size)) + 1
     for e in range(len(out)):
-        ci, cj = int(pose[e, 1] / cell_size), int(pose[e, 0] / cell_size)
-        i0, i1 = max(ci - n, 0), min(ci + n + 1, out.shape[1])
-        j0, j1 = max(cj - n, 0), min(cj + n + 1, out.shape[2])
-        if i0 >= i1 or j0 >= j1:  # off the map (a free slot's pose)
+        disc = disc_window(out.shape[1:], pose[e], radius, cell_size)
+        if disc is None:  # off the map (a free slot's pose)
             continue
-        ii, jj = np.mgrid[i0:i1, j0:j1]
-        near = np.hypot((jj + 0.5) * cell_size - pose[e, 0], (ii + 0.5) * cell_size - pose[e, 1])
-        out[e, i0:i1, j0:j1] &= near > radius
+        window, x, y = disc
+        out[e][window] &= np.hypot(x - pose[e, 0], y - pose[e, 1]) > radius
     return out
 
 
