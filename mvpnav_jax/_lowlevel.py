@@ -59,6 +59,23 @@ class StepPlan(NamedTuple):
     floor_ok: jax.Array  # bool[] the safety check passed (True when no camera was given)
 
 
+def _descender(field: jnp.ndarray, start: jnp.ndarray):
+    """(start clipped to the grid, ``move``): ``move(cell)`` gives (the next cell, whether it
+    moved) one step down ``field f32[H, W]``: to the 8-neighbour of least value if it is lower
+    than the cell's own (unreached cells count as ``_BIG``, off the grid too)."""
+    h, w = field.shape
+    padded = jnp.pad(jnp.where(jnp.isfinite(field), field, _BIG), 1, constant_values=_BIG)
+
+    def move(cell):
+        nb = cell[None, :] + NEIGHBOURS  # [8, 2]
+        vals = padded[nb[:, 0] + 1, nb[:, 1] + 1]
+        k = jnp.argmin(vals)
+        moved = vals[k] < padded[cell[0] + 1, cell[1] + 1]
+        return jnp.where(moved, nb[k], cell), moved
+
+    return jnp.clip(jnp.asarray(start, jnp.int32), 0, jnp.array([h - 1, w - 1])), move
+
+
 def descent_path(field: jnp.ndarray, start: jnp.ndarray, num_steps: int) -> jnp.ndarray:
     """``i32[num_steps + 1, 2]`` cells (row, col) from ``start`` down ``field f32[H, W]``.
 
@@ -66,19 +83,12 @@ def descent_path(field: jnp.ndarray, start: jnp.ndarray, num_steps: int) -> jnp.
     stays, so the path ends by repeating its last cell (a source, or a cell with no lower neighbour
     such as an unreachable one).
     """
-    h, w = field.shape
-    f = jnp.where(jnp.isfinite(field), field, _BIG)
-    padded = jnp.pad(f, 1, constant_values=_BIG)
+    start, move = _descender(field, start)
 
     def step(cell, _):
-        nb = cell[None, :] + NEIGHBOURS  # [8, 2]
-        vals = padded[nb[:, 0] + 1, nb[:, 1] + 1]
-        k = jnp.argmin(vals)
-        move = vals[k] < padded[cell[0] + 1, cell[1] + 1]
-        nxt = jnp.where(move, nb[k], cell)
+        nxt = move(cell)[0]
         return nxt, nxt
 
-    start = jnp.clip(jnp.asarray(start, jnp.int32), 0, jnp.array([h - 1, w - 1]))
     _, cells = jax.lax.scan(step, start, None, length=num_steps)
     return jnp.concatenate([start[None], cells], axis=0)
 
@@ -97,10 +107,7 @@ def projected_target(field: jnp.ndarray, start: jnp.ndarray, radius: jnp.ndarray
     """``i32[2]``: ``window_exit(descent_path(field, start, num_steps), start, radius)`` without
     the whole path: the descent stops at its first cell ``radius`` (Chebyshev, cells) or more from
     ``start``, or where it stops moving, so it takes about ``radius`` steps, not ``num_steps``."""
-    h, w = field.shape
-    f = jnp.where(jnp.isfinite(field), field, _BIG)
-    padded = jnp.pad(f, 1, constant_values=_BIG)
-    start = jnp.clip(jnp.asarray(start, jnp.int32), 0, jnp.array([h - 1, w - 1]))
+    start, move = _descender(field, start)
 
     def going(state):
         k, cell, moved = state
@@ -108,11 +115,7 @@ def projected_target(field: jnp.ndarray, start: jnp.ndarray, radius: jnp.ndarray
 
     def step(state):
         k, cell, _ = state
-        nb = cell[None, :] + NEIGHBOURS  # [8, 2]
-        vals = padded[nb[:, 0] + 1, nb[:, 1] + 1]
-        best = jnp.argmin(vals)
-        move = vals[best] < padded[cell[0] + 1, cell[1] + 1]
-        return k + 1, jnp.where(move, nb[best], cell), move
+        return (k + 1, *move(cell))
 
     return jax.lax.while_loop(going, step, (0, start, jnp.bool_(True)))[1]
 
