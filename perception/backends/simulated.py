@@ -313,18 +313,21 @@ def depth_edges(depth: torch.Tensor, threshold: float):
       valid depth in each pixel's 3x3 window.
     """
     shape = depth.shape
-    z = depth.reshape(-1, 1, *shape[-2:])
+    z = depth.reshape(-1, *shape[-2:])
     valid = z > 0
     inv = torch.where(valid, 1.0 / z.clamp(min=_MIN_DEPTH), 0.0)
 
     def bend(dim: int) -> torch.Tensor:
-        prev, nxt = inv.roll(1, dim), inv.roll(-1, dim)
-        ok = valid & valid.roll(1, dim) & valid.roll(-1, dim)
-        border = torch.zeros_like(ok)
-        border.index_fill_(dim, torch.tensor([0, shape[-1 if dim == 3 else -2] - 1]), True)
-        return torch.where(ok & ~border, (prev - 2 * inv + nxt).abs(), 0.0)
+        """The bend at the pixels with both neighbours along ``dim``; 0 elsewhere."""
+        n = z.shape[dim]
+        part = lambda x, start: x.narrow(dim, start, n - 2)  # noqa: E731
+        ok = part(valid, 0) & part(valid, 1) & part(valid, 2)
+        out = torch.zeros_like(inv)
+        out.narrow(dim, 1, n - 2).copy_(torch.where(
+            ok, (part(inv, 0) - 2 * part(inv, 1) + part(inv, 2)).abs(), 0.0))
+        return out
 
-    edge = valid & (torch.maximum(bend(2), bend(3)) > threshold * inv)
+    edge = valid & (torch.maximum(bend(-2), bend(-1)) > threshold * inv)
     hi = window_max(z, 1)
     lo = window_min(torch.where(valid, z, math.inf), 1)
     return edge.reshape(shape), lo.reshape(shape), hi.reshape(shape)
@@ -403,14 +406,17 @@ def _erode(labels: torch.Tensor, k: int) -> torch.Tensor:
     stays where its (2k+1)^2 window holds its label only. The image border does not erode."""
     if k == 0:
         return labels
-    return torch.where(window_max(labels, k) == window_min(labels, k), labels, 0)
+    small = labels.int()  # the same comparison on half the bytes (ids are far below 2^31)
+    return torch.where(window_max(small, k) == window_min(small, k), labels, 0)
 
 
-def _per_label(labels: torch.Tensor, values: torch.Tensor, n: int) -> torch.Tensor:
-    """f64[N, n]: the sum of ``values`` [N, h, w] over each frame's pixels of each label < n."""
+def _per_label(labels: torch.Tensor, values: torch.Tensor | None, n: int) -> torch.Tensor:
+    """f64[N, n]: the sum of ``values`` [N, h, w] (None: the pixel count) over each frame's
+    pixels of each label < n."""
     N = labels.shape[0]
     key = (torch.arange(N)[:, None, None] * n + labels).reshape(-1)
-    return torch.bincount(key, weights=values.reshape(-1).double(), minlength=N * n).reshape(N, n)
+    weights = None if values is None else values.reshape(-1).double()
+    return torch.bincount(key, weights=weights, minlength=N * n).reshape(N, n).double()
 
 
 def _target_table(prompts: Sequence[Sequence[str]]) -> torch.Tensor:
@@ -455,9 +461,8 @@ class SimulatedSegmentation:
         labels = torch.where(instance > 0, instance, torch.where(category == FLOOR, M, 0))
         kept = _erode(labels, cfg.erode_px)
 
-        ones = torch.ones(N, h, w)
-        area = _per_label(labels, ones, M + 1)
-        kept_area = _per_label(kept, ones, M + 1)
+        area = _per_label(labels, None, M + 1)
+        kept_area = _per_label(kept, None, M + 1)
         mean_depth = _per_label(labels, stage.depth.reshape(N, h, w), M + 1) / area.clamp(min=1)
         true_category = torch.zeros(N * (M + 1), dtype=torch.int64).scatter_reduce(
             0, (torch.arange(N)[:, None, None] * (M + 1) + labels).reshape(-1), category.reshape(-1),
