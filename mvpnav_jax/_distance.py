@@ -63,6 +63,10 @@ def distance_transform(mask: jnp.ndarray, cell_size: float | jnp.ndarray = 1.0) 
     mask = jnp.asarray(mask, bool)
     if mask.ndim != 2:
         raise ValueError(f"distance_transform expects a 2-D mask, got shape {mask.shape}")
-    d2 = _row_envelope(_column_distance_sq(mask))
+    # the quadratic pass runs along the shorter side: same squared distances (exact integers)
+    if mask.shape[0] < mask.shape[1]:
+        d2 = _row_envelope(_column_distance_sq(mask.T)).T
+    else:
+        d2 = _row_envelope(_column_distance_sq(mask))
     dist = jnp.sqrt(d2) * jnp.asarray(cell_size, jnp.float32)
     return jnp.where(d2 >= _BIG * 0.5, jnp.inf, dist)

@@ -29,6 +29,15 @@ def test_matches_scipy_on_random_masks(density):
     np.testing.assert_allclose(np.asarray(edt(mask, 1.0)), scipy_edt(mask, 1.0), rtol=1e-6, atol=1e-5)
 
 
+def test_wide_and_tall_maps_give_the_same_distances(house_maps):
+    # the quadratic pass runs along the shorter side; both orientations must agree bit for bit
+    for m in house_maps:
+        for mask in (m.obstacle, m.unknown):
+            wide = mask if mask.shape[0] < mask.shape[1] else mask.T
+            np.testing.assert_array_equal(np.asarray(edt(wide.T, 0.05)),
+                                          np.asarray(edt(wide, 0.05)).T, err_msg=m.name)
+
+
 def test_single_cell_gives_euclidean_distance():
     mask = np.zeros((300, 320), bool)
     mask[3, 5] = True
