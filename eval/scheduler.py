@@ -210,7 +210,7 @@ class Scheduler:
                     self.agent.start(slot, self.jobs[k], snapshot=k in self.sample)
                 for outcome in self.agent.step():
                     k = by_key[outcome.job.key]
-                    if k in self.sample:
+                    if k in self.sample and outcome.record["error"] is None:
                         self.files.save_sample(outcome)
                     self.files.append(outcome.record)
                     self.finished[k] = True

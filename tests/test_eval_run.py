@@ -151,6 +151,34 @@ def test_a_malformed_scene_is_recorded_and_the_run_goes_on(tmp_path):
     assert "broken.json" in error["error"] and error["stop_reason"] == "error"
 
 
+@pytest.mark.parametrize("part, method", [("start", "_start"), ("perception", "_perceive_one"),
+                                          ("action", "_action")])
+def test_an_error_in_one_episode_is_recorded_and_the_others_run_on(part, method, sequential,
+                                                                    tmp_path, monkeypatch):
+    victim = sorted(_by_key(_records(sequential)))[1]
+    original = getattr(BatchAgent, method)
+
+    def failing(self, slot, *args):
+        job = self.slots[slot].job if self.slots[slot] is not None else args[0]
+        if (job.episode.scene_id, job.episode.episode_id) == victim:
+            raise RuntimeError("injected")
+        return original(self, slot, *args)
+
+    monkeypatch.setattr(BatchAgent, method, failing)
+    summary = run_eval(load_config(None, QUICK + ["run.batch_size=2", f"run.out={tmp_path}"]),
+                       progress=False)
+    records = _records(tmp_path)
+    (error,) = [r for r in records if r["error"]]
+    assert (error["scene_id"], error["episode_id"]) == victim
+    assert error["error"].startswith(f"{part}: RuntimeError: injected (test_eval_run.py:")
+    assert error["stop_reason"] == "error" and error["success"] is None
+    # the other episodes give what they give in a clean run, one at a time
+    others = _by_key(r for r in records if not r["error"])
+    clean = _by_key(_records(sequential))
+    assert others == {k: v for k, v in clean.items() if k != victim}
+    assert summary["num_episodes"] == 2 and summary["num_errors"] == 1
+
+
 def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
     from eval.bench_eval import run
 

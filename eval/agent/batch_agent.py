@@ -19,12 +19,18 @@ ground truth, with noise (``perception.backends.simulated``); the simulated judg
 of the judge frames truly shows the goal category (``JudgeRequest.evidence``), standing in for a
 VLM looking at it. Nothing else reads the scene.
 
+An exception in one episode's own work (its start, perception, phase logic, record) ends that
+episode only: its record names the error (``stop_reason`` "error") and the slot takes the next
+episode. The batched kernels serve every slot at once; an exception there stops the run (the
+finished episodes are on disk and ``--resume`` goes on).
+
 Legend: ``B`` slots, ``H, W`` map, ``h, w`` image, ``C`` categories.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import traceback
 
 import jax
 import jax.numpy as jnp
@@ -156,6 +162,7 @@ class BatchAgent:
         self.goal = np.zeros((B, 2), np.float32)
         self.obs = None  # the latest frame of every slot (numpy)
         self._blocked_plan = np.zeros(B, bool)  # this step's plan could not reach or saw no floor
+        self._failed: list[EpisodeOutcome] = []  # episodes ended by an error, not yet returned
         self._goal_fields: dict[tuple[int, str], np.ndarray] = {}
         arrays_, cam, cfg = arrays, self.camera, self.sim_config
         mapped = resolve_strategy() != "vmap"
@@ -182,10 +189,21 @@ class BatchAgent:
 
     @property
     def busy(self) -> bool:
-        return any(s is not None for s in self.slots)
+        """Whether a slot holds an episode, or an episode an error ended awaits ``step``."""
+        return bool(self._failed) or any(s is not None for s in self.slots)
 
     def start(self, slot: int, job: EpisodeJob, snapshot: bool = False) -> None:
-        """Begin ``job`` in ``slot`` (free); ``snapshot`` keeps its first value map."""
+        """Begin ``job`` in ``slot`` (free); ``snapshot`` keeps its first value map. An error
+        ends the episode at once (the next ``step`` returns its record)."""
+        try:
+            self._start(slot, job, snapshot)
+        except Exception as error:  # noqa: BLE001 (the episode's record names it)
+            s, self.slots[slot] = self.slots[slot], None
+            self.sim.done[slot] = True
+            self._failed.append(EpisodeOutcome(job, self._error_record(job, s, "start", error),
+                                               np.zeros((0, 2), np.float32)))
+
+    def _start(self, slot: int, job: EpisodeJob, snapshot: bool) -> None:
         spec = self.reasoner.parse_goal(job.episode.object_category)
         s = _Slot(job=job, main=spec.main, sub=spec.sub, todo=self.settings.turns_per_scan,
                   rng=np.random.default_rng(job.seed), want_snapshot=snapshot)
@@ -208,8 +226,9 @@ class BatchAgent:
 
     def step(self) -> list[EpisodeOutcome]:
         """One action for every busy slot; returns the episodes that ended."""
-        if not self.busy:
-            return []
+        if not any(s is not None for s in self.slots):
+            finished, self._failed = self._failed, []
+            return finished
         staged = [b for b, s in enumerate(self.slots)
                   if s is not None and s.needs_stage and s.phase == NAVIGATE]
         if staged:
@@ -231,7 +250,10 @@ class BatchAgent:
         actions = np.full(self.B, STOP, np.int32)
         for b, s in enumerate(self.slots):
             if s is not None:
-                actions[b] = self._action(b, s, local[b], plan_action[b] if plan else STOP)
+                try:
+                    actions[b] = self._action(b, s, local[b], plan_action[b] if plan else STOP)
+                except Exception as error:  # noqa: BLE001
+                    self._failed.append(self._fail(b, "action", error))
         sim, obs = self._advance(self.sim, actions)
         self.sim = jax.tree_util.tree_map(np.array, sim)
         self.obs = jax.tree_util.tree_map(np.array, obs)  # writable copies, for torch
@@ -325,7 +347,6 @@ class BatchAgent:
 
     def _after_step(self, actions: np.ndarray) -> list[EpisodeOutcome]:
         """Frames into the stage buffers, collisions into the maps, stage and episode ends."""
-        cfg = self.settings
         active = torch.tensor([s is not None for s in self.slots])
         o = self.obs
         self.buffer.add(torch.from_numpy(o.rgb), torch.from_numpy(o.camera_pose), active,
@@ -335,35 +356,47 @@ class BatchAgent:
         local = self._local(poses)
         collided = np.asarray(self.sim.collided)
         done = np.asarray(self.sim.done)
-        finished = []
+        finished, self._failed = self._failed, []
         for b, s in enumerate(self.slots):
             if s is None:
                 continue
-            s.positions.append(poses[b, :2].copy())
-            if done[b]:
-                finished.append(self._finish(b, s))
-                continue
-            if collided[b]:
-                self._mark_collision(b, local[b])
-            if s.phase != NAVIGATE:
-                continue
-            if collided[b] and self._blocked(b, self.goal[b]):
-                s.needs_stage = True  # the collision closed g_mid: the steps would push into it
-            s.stage_steps += 1
-            gap = float(np.hypot(*(local[b, :2] - self.goal[b])))
-            entering = s.goal_far and gap <= float(cfg.params.replan_radius)
-            if entering and s.mode == "explore" and s.stage_steps >= cfg.min_stage_steps:
-                s.needs_stage = True
-            elif s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b]):
-                # still on its way to g_mid (in explore mode, to a goal it may keep)
-                s.needs_stage, s.unfinished = True, s.mode == "explore"
-            s.blocked = s.blocked + 1 if self._blocked_plan[b] else 0
-            if cfg.blocked_steps and s.blocked >= cfg.blocked_steps:
-                s.needs_stage, s.blocked = True, 0
-            if cfg.replan_every_step:
-                s.needs_stage = True
-            self._check_stuck(b, s, local[b])
+            try:
+                outcome = self._after_slot_step(b, s, poses[b], local[b], bool(collided[b]),
+                                                bool(done[b]))
+            except Exception as error:  # noqa: BLE001
+                outcome = self._fail(b, "step", error)
+            if outcome is not None:
+                finished.append(outcome)
         return finished
+
+    def _after_slot_step(self, b: int, s: _Slot, pose: np.ndarray, local: np.ndarray,
+                         collided: bool, done: bool) -> EpisodeOutcome | None:
+        """One slot's bookkeeping after a step: its record when the episode ended, else None."""
+        cfg = self.settings
+        s.positions.append(pose[:2].copy())
+        if done:
+            return self._finish(b, s)
+        if collided:
+            self._mark_collision(b, local)
+        if s.phase != NAVIGATE:
+            return None
+        if collided and self._blocked(b, self.goal[b]):
+            s.needs_stage = True  # the collision closed g_mid: the steps would push into it
+        s.stage_steps += 1
+        gap = float(np.hypot(*(local[:2] - self.goal[b])))
+        entering = s.goal_far and gap <= float(cfg.params.replan_radius)
+        if entering and s.mode == "explore" and s.stage_steps >= cfg.min_stage_steps:
+            s.needs_stage = True
+        elif s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b]):
+            # still on its way to g_mid (in explore mode, to a goal it may keep)
+            s.needs_stage, s.unfinished = True, s.mode == "explore"
+        s.blocked = s.blocked + 1 if self._blocked_plan[b] else 0
+        if cfg.blocked_steps and s.blocked >= cfg.blocked_steps:
+            s.needs_stage, s.blocked = True, 0
+        if cfg.replan_every_step:
+            s.needs_stage = True
+        self._check_stuck(b, s, local)
+        return None
 
     def _check_stuck(self, b: int, s: _Slot, pose: np.ndarray) -> None:
         """Start a recovery after ``stuck_steps`` steps without ``stuck_distance`` of progress."""
@@ -411,6 +444,10 @@ class BatchAgent:
         index = torch.tensor(rows)
         if bool(have.any()):
             self._perceive([r for r, h in zip(rows, have.tolist()) if h])
+            rows = [b for b in rows if self.slots[b] is not None]
+            if not rows:
+                return
+            index = torch.tensor(rows)
         sub = select_rows(self.perception, index)
         obstacle, unknown, _ = occupancy.planner_inputs(sub.occupancy, cfg.protocol.agent_radius)
         obstacle = obstacle.numpy() | self.collision[rows]
@@ -521,9 +558,13 @@ class BatchAgent:
         """The stage's frames of ``rows`` through the backends into the map and the GSSL, one
         slot at a time: stacking slots pads their stages to the longest, and the reductions over
         padded frames (the scale fit's) round differently, so an episode's result would depend on
-        the episodes beside it. Most stage ends come one at a time anyway."""
+        the episodes beside it. Most stage ends come one at a time anyway. An error ends its
+        episode (the slot is freed)."""
         for b in rows:
-            self._perceive_one(b)
+            try:
+                self._perceive_one(b)
+            except Exception as error:  # noqa: BLE001
+                self._failed.append(self._fail(b, "perception", error))
 
     def _perceive_one(self, b: int) -> None:
         cfg = self.settings
@@ -580,6 +621,34 @@ class BatchAgent:
                 "title": f"{self.slots[b].job.key}: {self.slots[b].job.episode.object_category}"}
 
     # ------------------------------------------------------------------ ends
+
+    def _fail(self, b: int, where: str, error: Exception) -> EpisodeOutcome:
+        """End slot ``b``'s episode for ``error`` raised in its ``where`` part: the record names
+        it, the slot is freed (its simulator state marked done, so it is not rendered)."""
+        s = self.slots[b]
+        self.slots[b] = None
+        self.sim.done[b] = True
+        trajectory = np.stack(s.positions) if s.positions else np.zeros((0, 2), np.float32)
+        return EpisodeOutcome(s.job, self._error_record(s.job, s, where, error, b), trajectory)
+
+    def _error_record(self, job: EpisodeJob, s: _Slot | None, where: str, error: Exception,
+                      b: int | None = None) -> dict:
+        """The record of an episode an error ended: no metrics, what it had done, and the
+        error with the line that raised it."""
+        frame = traceback.extract_tb(error.__traceback__)[-1:] or [None]
+        at = f" ({frame[0].filename.rsplit('/', 1)[-1]}:{frame[0].lineno})" if frame[0] else ""
+        ep = job.episode
+        steps = lambda name: None if b is None else getattr(self.sim, name)[b].item()  # noqa: E731
+        return {
+            "episode_id": ep.episode_id, "scene_id": ep.scene_id,
+            "object_category": ep.object_category, "success": None, "spl": None,
+            "soft_spl": None, "distance_to_goal": None, "num_steps": steps("num_steps"),
+            "path_length": steps("path_length"), "geodesic_distance": ep.geodesic_distance,
+            "collisions": steps("collisions"), "stop_reason": "error",
+            "stages": s.stage if s else 0, "judge_attempts": s.judge_attempts if s else 0,
+            "error": f"{where}: {type(error).__name__}: {error}{at}",
+            "fallbacks": s.fallbacks if s else [],
+        }
 
     def _finish(self, b: int, s: _Slot) -> EpisodeOutcome:
         """The episode's record; the slot is freed."""
