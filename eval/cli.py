@@ -93,6 +93,8 @@ def _parser() -> argparse.ArgumentParser:
     _run_args(b)
     b.add_argument("--reference-episodes", type=int, default=4,
                    help="episodes the sequential reference loop runs")
+    b.add_argument("--repeats", type=int, default=1,
+                   help="warm and reference passes, alternating; medians are reported")
 
     scenes = sub.add_parser("scenes", help="look at, generate and convert houses")
     scenes_sub = scenes.add_subparsers(dest="action", required=True)
@@ -186,7 +188,7 @@ def _run(args: argparse.Namespace) -> int:
         else:
             from .bench_eval import run as bench_eval
 
-            bench_eval(cfg, args.reference_episodes)
+            bench_eval(cfg, args.reference_episodes, repeats=args.repeats)
     elif args.command == "bench" and args.target == "kernels":
         from mvpnav_jax import configure_host_devices
 

@@ -184,9 +184,13 @@ def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
 
     cfg = load_config(None, ["run.num_scenes=1", "run.episodes=2", "protocol.max_steps=20",
                              "run.batch_size=2"])
-    row = run(cfg, reference_episodes=1, out=tmp_path / "eval.json")
+    row = run(cfg, reference_episodes=1, out=tmp_path / "eval.json", repeats=3)
     rates = row["episodes_per_hour"]
     assert row["episodes"] == 2 and all(v > 0 for v in rates.values())
+    # three alternating passes of each loop, and their medians
+    assert [len(v) for v in row["runs"].values()] == [3, 3]
+    assert rates["batched_warm"] == sorted(row["runs"]["batched_warm"])[1]
+    assert rates["reference"] == sorted(row["runs"]["reference"])[1]
     assert row["speedup_warm_vs_reference"] == pytest.approx(rates["batched_warm"] / rates["reference"])
     assert json.loads((tmp_path / "eval.json").read_text())["batch_size"] == 2
     assert "warm batched / reference" in capsys.readouterr().out
