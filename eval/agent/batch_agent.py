@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import traceback
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -635,16 +636,16 @@ class BatchAgent:
                       b: int | None = None) -> dict:
         """The record of an episode an error ended: no metrics, what it had done, and the
         error with the line that raised it."""
-        frame = traceback.extract_tb(error.__traceback__)[-1:] or [None]
-        at = f" ({frame[0].filename.rsplit('/', 1)[-1]}:{frame[0].lineno})" if frame[0] else ""
+        raised = traceback.extract_tb(error.__traceback__)
+        at = f" ({Path(raised[-1].filename).name}:{raised[-1].lineno})" if raised else ""
         ep = job.episode
-        steps = lambda name: None if b is None else getattr(self.sim, name)[b].item()  # noqa: E731
+        so_far = lambda name: None if b is None else getattr(self.sim, name)[b].item()  # noqa: E731
         return {
             "episode_id": ep.episode_id, "scene_id": ep.scene_id,
             "object_category": ep.object_category, "success": None, "spl": None,
-            "soft_spl": None, "distance_to_goal": None, "num_steps": steps("num_steps"),
-            "path_length": steps("path_length"), "geodesic_distance": ep.geodesic_distance,
-            "collisions": steps("collisions"), "stop_reason": "error",
+            "soft_spl": None, "distance_to_goal": None, "num_steps": so_far("num_steps"),
+            "path_length": so_far("path_length"), "geodesic_distance": ep.geodesic_distance,
+            "collisions": so_far("collisions"), "stop_reason": "error",
             "stages": s.stage if s else 0, "judge_attempts": s.judge_attempts if s else 0,
             "error": f"{where}: {type(error).__name__}: {error}{at}",
             "fallbacks": s.fallbacks if s else [],
