@@ -442,13 +442,12 @@ class BatchAgent:
         """Perception, reasoning and a stage plan for the slots ``rows``."""
         cfg = self.settings
         have = self.buffer.count[rows] > 0
-        index = torch.tensor(rows)
         if bool(have.any()):
             self._perceive([r for r, h in zip(rows, have.tolist()) if h])
-            rows = [b for b in rows if self.slots[b] is not None]
+            rows = [b for b in rows if self.slots[b] is not None]  # less those it failed
             if not rows:
                 return
-            index = torch.tensor(rows)
+        index = torch.tensor(rows)
         sub = select_rows(self.perception, index)
         obstacle, unknown, _ = occupancy.planner_inputs(sub.occupancy, cfg.protocol.agent_radius)
         obstacle = obstacle.numpy() | self.collision[rows]
