@@ -244,11 +244,10 @@ def _generators(stage: RenderedStage, stream: int) -> list[torch.Generator]:
     return [_generator(int(s), int(k), stream) for s, k in zip(stage.episode_seed, stage.stage_index)]
 
 
-def _per_frame(generators: Sequence[torch.Generator], T: int, draws) -> list[torch.Tensor]:
-    """Fill one tensor [B, T, *shape] per ``(shape, dtype)`` of ``draws[0]`` by calling
-    ``draws[1](generator, *frame_slices)``, episode by episode and frame after frame: the first
+def _per_frame(generators: Sequence[torch.Generator], T: int, specs, draw) -> list[torch.Tensor]:
+    """One tensor [B, T, *shape] per ``(shape, dtype)`` of ``specs``, filled by
+    ``draw(generator, *its frame's slices)`` episode by episode and frame after frame: the first
     frames' draws never depend on how many frames follow."""
-    specs, draw = draws
     out = [torch.empty((len(generators), T, *shape), dtype=dtype) for shape, dtype in specs]
     for b, g in enumerate(generators):
         for t in range(T):
@@ -338,9 +337,9 @@ def _degrade_depth(config: SimulatedPerceptionConfig, depth: torch.Tensor,
     """Flying pixels, noise, dropped pixels and the range on the true depth f32[B, T, h, w];
     metres, 0 invalid."""
     B, T, h, w = depth.shape
-    eps, u = _per_frame(generators, T, (
-        [((h, w), torch.float32), ((3, h, w), torch.float32)],
-        lambda g, e, v: (torch.randn(h, w, generator=g, out=e), torch.rand(3, h, w, generator=g, out=v))))
+    eps, u = _per_frame(generators, T, [((h, w), torch.float32), ((3, h, w), torch.float32)],
+                        lambda g, e, v: (torch.randn(h, w, generator=g, out=e),
+                                         torch.rand(3, h, w, generator=g, out=v)))
     valid = depth > 0
     edge, lo, hi = depth_edges(depth, config.edge_threshold)
     flying = edge & (u[:, :, 0] < config.flying_pixel_rate)
@@ -500,8 +499,8 @@ class SimulatedSegmentation:
         for b, g in enumerate(_generators(stage, _MASK_STREAM)):
             seen = stage.instance[b][valid[b]]
             m_b = int(seen.max()) + 1 if seen.numel() else 1
-            (draws,) = _per_frame([g], T, ([((4, m_b), torch.float64)], lambda gen, d: torch.rand(
-                4, m_b, generator=gen, dtype=torch.float64, out=d)))
+            (draws,) = _per_frame([g], T, [((4, m_b), torch.float64)], lambda gen, d: torch.rand(
+                4, m_b, generator=gen, dtype=torch.float64, out=d))
             out[b, :, :, :m_b] = draws[0]
         return out
 
