@@ -179,6 +179,33 @@ def test_an_error_in_one_episode_is_recorded_and_the_others_run_on(part, method,
     assert summary["num_episodes"] == 2 and summary["num_errors"] == 1
 
 
+def test_a_reasoning_error_ends_only_its_episode(sequential, tmp_path, monkeypatch):
+    from perception.reasoning.prior import PriorReasoner
+
+    victim = sorted(_by_key(_records(sequential)))[1]
+    original = PriorReasoner.decide
+    calls = []
+
+    def failing(self, queries):
+        calls.append(len(queries))
+        if any(q.episode_key == "/".join(victim) for q in queries):
+            raise RuntimeError("injected")
+        return original(self, queries)
+
+    monkeypatch.setattr(PriorReasoner, "decide", failing)
+    summary = run_eval(load_config(None, QUICK + ["run.batch_size=3", f"run.out={tmp_path}"]),
+                       progress=False)
+    records = _records(tmp_path)
+    (error,) = [r for r in records if r["error"]]
+    assert (error["scene_id"], error["episode_id"]) == victim
+    assert error["error"].startswith("reasoning: RuntimeError: injected (test_eval_run.py:")
+    assert 3 in calls  # a batched call raised, and was retried one episode at a time
+    others = _by_key(r for r in records if not r["error"])
+    clean = _by_key(_records(sequential))
+    assert others == {k: v for k, v in clean.items() if k != victim}
+    assert summary["num_episodes"] == 2 and summary["num_errors"] == 1
+
+
 def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
     from eval.bench_eval import run
 

@@ -19,10 +19,10 @@ ground truth, with noise (``perception.backends.simulated``); the simulated judg
 of the judge frames truly shows the goal category (``JudgeRequest.evidence``), standing in for a
 VLM looking at it. Nothing else reads the scene.
 
-An exception in one episode's own work (its start, perception, phase logic, record) ends that
-episode only: its record names the error (``stop_reason`` "error") and the slot takes the next
-episode. The batched kernels serve every slot at once; an exception there stops the run (the
-finished episodes are on disk and ``--resume`` goes on).
+An exception in one episode's own work (its start, perception, reasoning, phase logic, record)
+ends that episode only: its record names the error (``stop_reason`` "error") and the slot takes
+the next episode. The batched kernels serve every slot at once; an exception there stops the run
+(the finished episodes are on disk and ``--resume`` goes on).
 
 Legend: ``B`` slots, ``H, W`` map, ``h, w`` image, ``C`` categories.
 """
@@ -447,48 +447,33 @@ class BatchAgent:
             rows = [b for b in rows if self.slots[b] is not None]  # less those it failed
             if not rows:
                 return
-        index = torch.tensor(rows)
-        sub = select_rows(self.perception, index)
+        sub = select_rows(self.perception, torch.tensor(rows))
         obstacle, unknown, _ = occupancy.planner_inputs(sub.occupancy, cfg.protocol.agent_radius)
         obstacle = obstacle.numpy() | self.collision[rows]
         self.occupied[rows] = occupancy.occupied_cells(sub.occupancy).numpy()
         self.obstacle[rows], self.unknown[rows] = obstacle, unknown.numpy()
         poses = self._local(np.asarray(self.sim.pose, np.float32))[rows]
-        views = [entity_view(self.perception.gssl, b, self._corner(b)) for b in rows]
-        decisions = self.reasoner.decide([self._query(b, poses[k], views[k])
-                                          for k, b in enumerate(rows)])
-        headings, explore = np.zeros(len(rows), np.float32), np.zeros(len(rows), np.float32)
-        goal = np.zeros((len(rows), 2), np.float32)
-        use_goal = np.zeros(len(rows), bool)
+        decided = self._decide(rows, poses)
         scores = torch.full(self.perception.gssl.score.shape, math.nan)
         scored = torch.zeros_like(scores, dtype=torch.bool)
-        for k, (b, d) in enumerate(zip(rows, decisions)):
-            s, view = self.slots[b], views[k]
-            if len(view.slot):
-                scores[b, view.slot] = torch.from_numpy(np.asarray(d.scores, np.float32))
-                scored[b, view.slot] = True
-            if d.fallback:
-                s.fallbacks.append(d.fallback)
-            s.mode = d.mode if d.target >= 0 or d.mode == "explore" else "explore"
-            s.target = int(view.slot[d.target]) if s.mode == "find" else -1
-            if s.mode == "find":
-                center = view.center[d.target]
-                headings[k] = math.atan2(center[1] - poses[k, 1], center[0] - poses[k, 0])
-                point = approach_point(self.obstacle[b], self.occupied[b], poses[k], center,
-                                       view.size[d.target],
-                                       float(self.perception.gssl.yaw[b, s.target]),
-                                       0.7 * cfg.judge_radius, self.cell)
-                if point is not None:
-                    goal[k], use_goal[k] = point, True
-            else:
-                headings[k] = poses[k, 2] + DIRECTION_OFFSETS[DIRECTIONS.index(d.direction)]
-                explore[k] = 1.0
-                if self._keeps_goal(b, s):
-                    goal[k], use_goal[k] = self.goal[b], True
-            s.kept = s.kept + 1 if use_goal[k] and s.mode == "explore" else 0
-            s.unfinished = False
+        aims = {}  # slot: (heading, explore, goal, use_goal) of its stage plan
+        for k, b in enumerate(rows):
+            if b not in decided:
+                continue
+            try:
+                aims[b] = self._aim(b, poses[k], *decided[b], scores, scored)
+            except Exception as error:  # noqa: BLE001
+                scored[b] = False
+                self._failed.append(self._fail(b, "reasoning", error))
+        keep = [k for k, b in enumerate(rows) if b in aims]
         self.perception.gssl = G.set_scores(self.perception.gssl, scores, scored)
-        entities = G.to_entities(select_rows(self.perception, index).gssl, cfg.planner_entities)
+        if not keep:
+            return
+        rows, poses = [rows[k] for k in keep], poses[keep]
+        headings, explore, goal, use_goal = (np.array(x, dtype) for x, dtype in zip(
+            zip(*(aims[b] for b in rows)), (np.float32, np.float32, np.float32, bool)))
+        entities = G.to_entities(select_rows(self.perception, torch.tensor(rows)).gssl,
+                                 cfg.planner_entities)
         goals, has_goal, fields = self.planner.stage(self.obstacle[rows], self.unknown[rows],
                                                      entities, poses, headings, explore, goal,
                                                      use_goal)
@@ -507,6 +492,56 @@ class BatchAgent:
             if s.want_snapshot and s.snapshot is None:
                 s.snapshot = self._snapshot(b, k, entities, poses[k], headings[k], explore[k],
                                             goal[k], use_goal[k])
+
+    def _decide(self, rows: list[int], poses: np.ndarray) -> dict:
+        """The reasoning backend's decisions for the slots ``rows`` (map-frame ``poses`` f32[E, 3]):
+        {slot: (its entity view, its Decision)}. One batched call; if it raises, one call per
+        slot, and a slot whose call raises ends its episode (absent from the result)."""
+        views = [entity_view(self.perception.gssl, b, self._corner(b)) for b in rows]
+        try:
+            decisions = self.reasoner.decide([self._query(b, poses[k], views[k])
+                                              for k, b in enumerate(rows)])
+            return {b: (views[k], d) for k, (b, d) in enumerate(zip(rows, decisions))}
+        except Exception:  # noqa: BLE001 (retried slot by slot, which names the episode)
+            pass
+        decided = {}
+        for k, b in enumerate(rows):
+            try:
+                decided[b] = views[k], self.reasoner.decide([self._query(b, poses[k], views[k])])[0]
+            except Exception as error:  # noqa: BLE001
+                self._failed.append(self._fail(b, "reasoning", error))
+        return decided
+
+    def _aim(self, b: int, pose: np.ndarray, view, d, scores: torch.Tensor,
+             scored: torch.Tensor) -> tuple[float, float, np.ndarray, bool]:
+        """Slot ``b``'s decision ``d`` on its entity ``view`` applied: its scores into ``scores``
+        and ``scored`` [B, N], its mode and target; returns the stage plan's (heading, explore
+        gate, approach point (x, y), whether the point replaces the argmax)."""
+        cfg, s = self.settings, self.slots[b]
+        if len(view.slot):
+            scores[b, view.slot] = torch.from_numpy(np.asarray(d.scores, np.float32))
+            scored[b, view.slot] = True
+        if d.fallback:
+            s.fallbacks.append(d.fallback)
+        s.mode = d.mode if d.target >= 0 or d.mode == "explore" else "explore"
+        s.target = int(view.slot[d.target]) if s.mode == "find" else -1
+        goal, use_goal = np.zeros(2, np.float32), False
+        if s.mode == "find":
+            center = view.center[d.target]
+            heading, explore = math.atan2(center[1] - pose[1], center[0] - pose[0]), 0.0
+            point = approach_point(self.obstacle[b], self.occupied[b], pose, center,
+                                   view.size[d.target], float(self.perception.gssl.yaw[b, s.target]),
+                                   0.7 * cfg.judge_radius, self.cell)
+            if point is not None:
+                goal, use_goal = point, True
+        else:
+            heading = pose[2] + DIRECTION_OFFSETS[DIRECTIONS.index(d.direction)]
+            explore = 1.0
+            if self._keeps_goal(b, s):
+                goal, use_goal = self.goal[b], True
+        s.kept = s.kept + 1 if use_goal and s.mode == "explore" else 0
+        s.unfinished = False
+        return heading, explore, goal, use_goal
 
     def _uninflated_where_cut_off(self, rows, entities, poses, headings, explore, goal, use_goal,
                                   goals, has_goal, fields) -> None:
