@@ -40,6 +40,7 @@ perception:
   iou_threshold: 0.15        # 3D IoU to associate a detection with a GSSL entry
   gssl_capacity: 128         # entity slots of the GSSL
   map_range: 5.0             # metres of depth beyond which pixels stay out of the map
+  free_space: true           # rays crossing a cell at the agent's heights count against its obstacles
   simulated:                 # the simulated foundation models' rates (SimulatedPerceptionConfig)
     model_frame: random      # random, first_camera or world
     scale_range: [0.5, 2.0]  # model units per metre, drawn log-uniformly per stage

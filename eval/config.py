@@ -126,6 +126,8 @@ class PerceptionConfig:
       iou_threshold: 3D IoU above which a detection joins a GSSL entry.
       gssl_capacity: entity slots N of the GSSL and its padded tensors.
       map_range: metres of depth beyond which pixels stay out of the map.
+      free_space: rays that pass a cell at the agent's heights count against its obstacle
+        points (``perception.free_space``).
       simulated: the simulated backends' rates (ignored under ``oracle``).
     """
 
@@ -138,6 +140,7 @@ class PerceptionConfig:
     iou_threshold: float = AgentSettings.iou_threshold
     gssl_capacity: int = AgentSettings.gssl_capacity
     map_range: float = AgentSettings.map_range
+    free_space: bool = AgentSettings.free_space
     simulated: SimulatedConfig = dataclasses.field(default_factory=SimulatedConfig)
 
 
@@ -183,7 +186,7 @@ _AGENT_TYPES = typing.get_type_hints(AgentSettings)
 # AgentSettings fields set elsewhere: by the protocol and planner sections, by the perception
 # section, and by the benchmark's reference loop
 _NOT_AGENT = ("protocol", "params", "replan_every_step", "gssl_capacity", "occupancy_stride",
-              "min_baseline", "iou_threshold", "map_range")
+              "min_baseline", "iou_threshold", "map_range", "free_space")
 AgentConfig = dataclasses.make_dataclass(
     "AgentConfig",
     [(f.name, _AGENT_TYPES[f.name], dataclasses.field(default=f.default))

@@ -38,7 +38,7 @@ def settings_from_config(cfg: EvalConfig) -> AgentSettings:
     return AgentSettings(protocol=protocol_of(cfg), params=planner_params(cfg),
                          gssl_capacity=p.gssl_capacity, occupancy_stride=p.occupancy_stride,
                          min_baseline=p.min_baseline, iou_threshold=p.iou_threshold,
-                         map_range=p.map_range, **agent)
+                         map_range=p.map_range, free_space=p.free_space, **agent)
 
 
 def make_reasoner_from_config(cfg: EvalConfig):

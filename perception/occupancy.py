@@ -23,6 +23,8 @@ What a point says about its cell, by its height z above the floor (world z up):
   contradicts the mask and counts as neither).
 
 Counts, not flags, are kept so that ``planner_inputs`` can demand several hits (noise robustness).
+Rays that crossed a cell at the band's heights (``perception.free_space``, when the pipeline is
+asked for them) count with its floor points against its obstacle points.
 Legend as in ``perception.types``; ``P`` points per episode (any frame dimensions, flattened).
 """
 
@@ -57,6 +59,8 @@ class OccupancyMap:
     Attributes:
       obstacle: i64[B, H, W], obstacle points per cell.
       floor: i64[B, H, W], free-floor points per cell.
+      clear: f32[B, H, W], rays that crossed the cell at the band's heights
+        (``perception.free_space``).
       explored: bool[B, H, W], cells that received a seen point.
       origin: f32[B, 2], each episode's grid corner (x0, y0), metres.
       cell_size: metres per cell, shared.
@@ -64,6 +68,7 @@ class OccupancyMap:
 
     obstacle: torch.Tensor
     floor: torch.Tensor
+    clear: torch.Tensor
     explored: torch.Tensor
     origin: torch.Tensor
     cell_size: float
@@ -80,7 +85,7 @@ def empty(B: int, grid_shape: tuple[int, int], origin: torch.Tensor, cell_size: 
     H, W = grid_shape
     origin = torch.as_tensor(origin, dtype=torch.float32, device=device).reshape(B, 2)
     zeros = torch.zeros((B, H, W), dtype=torch.int64, device=origin.device)
-    return OccupancyMap(zeros, zeros.clone(), zeros.bool(), origin, float(cell_size))
+    return OccupancyMap(zeros, zeros.clone(), zeros.float(), zeros.bool(), origin, float(cell_size))
 
 
 def _cells(rel_x: torch.Tensor, rel_y: torch.Tensor, shape: tuple[int, int]
@@ -142,6 +147,7 @@ def _add_counts(state: OccupancyMap, flat: torch.Tensor, seen: torch.Tensor, flo
     return OccupancyMap(
         obstacle=state.obstacle + counts[2],
         floor=state.floor + counts[0],
+        clear=state.clear,
         explored=state.explored | hit[0] | hit[1] | hit[2],
         origin=state.origin,
         cell_size=state.cell_size,
@@ -285,6 +291,7 @@ def update_from_depth(state: OccupancyMap, depth: torch.Tensor, K: torch.Tensor,
     return OccupancyMap(
         obstacle=state.obstacle + counts[2][inner],
         floor=state.floor + counts[0][inner],
+        clear=state.clear,
         explored=state.explored | (hit[0] | hit[1] | hit[2])[inner],
         origin=state.origin,
         cell_size=state.cell_size,
@@ -360,7 +367,8 @@ def occupied_cells(state: OccupancyMap, min_hits: int = MIN_HITS,
                    floor_ratio: float = FLOOR_RATIO) -> torch.Tensor:
     """bool[B, H, W]: the obstacle cells before inflation (``planner_inputs`` explains the
     thresholds)."""
-    return (state.obstacle >= min_hits) & (state.obstacle > floor_ratio * state.floor)
+    free = state.floor + state.clear
+    return (state.obstacle >= min_hits) & (state.obstacle > floor_ratio * free)
 
 
 def planner_inputs(state: OccupancyMap, agent_radius: float = 0.18, min_hits: int = MIN_HITS,
@@ -374,8 +382,9 @@ def planner_inputs(state: OccupancyMap, agent_radius: float = 0.18, min_hits: in
       min_hits: obstacle points a cell needs to count as an obstacle.
       min_floor_hits: floor points a cell needs to count as free floor.
       floor_ratio: a cell is an obstacle only with more than ``floor_ratio`` obstacle points per
-        floor point: depth noise and flying pixels scatter a few obstacle points over free floor
-        that is seen again and again, while the floor under a solid stays hidden.
+        floor point or clearing ray: depth noise and flying pixels scatter a few obstacle points
+        over free floor that is seen (or seen through) again and again, while the floor under a
+        solid stays hidden.
 
     Returns:
       (obstacle, unknown, floor), bool[B, H, W] each: obstacle cells inflated by ``agent_radius``;

@@ -17,6 +17,7 @@ import dataclasses
 import torch
 
 from . import gssl as gssl_lib
+from . import free_space as free_space_lib
 from . import occupancy
 from .alignment import Alignment, align_stage, to_world
 from .instances import detection_boxes_from_depth
@@ -62,7 +63,8 @@ def init(batch: int, grid_shape: tuple[int, int], origin, cell_size: float,
 def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPrediction,
                  detections: Detections, kinds: torch.Tensor, *, min_baseline: float = 0.3,
                  iou_threshold: float = 0.15, occupancy_stride: int = OCCUPANCY_STRIDE,
-                 map_range: float = 10.0) -> tuple[PerceptionState, Alignment]:
+                 map_range: float = 10.0, free_space: bool = True
+                 ) -> tuple[PerceptionState, Alignment]:
     """Fold one stage of frames into each episode's map and GSSL.
 
     The map takes every ``occupancy_stride``-th pixel row and column (``OCCUPANCY_STRIDE``),
@@ -82,6 +84,9 @@ def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPred
       occupancy_stride: pixel subsampling of the points binned into the map (1: every pixel).
       map_range: metres of metric depth beyond which pixels stay out of the map (a geometry
         model's error grows with distance); the boxes use every depth.
+      free_space: also count, per cell, the rays that cross it at the band's heights
+        (``perception.free_space``), which ``occupancy.occupied_cells`` weighs against its
+        obstacle points.
 
     Returns:
       (the new state, the stage's alignment: scale, rotation, translation and method per episode).
@@ -91,6 +96,12 @@ def stage_update(state: PerceptionState, frames: StageFrames, pred: GeometryPred
     occ = occupancy.update_from_depth(state.occupancy, depth, pred.K, cam_to_world,
                                       frame_valid=frames.valid, floor_mask=detections.floor,
                                       stride=occupancy_stride, max_depth=map_range)
+    if free_space:
+        clear = free_space_lib.clear_counts(occ.shape, occ.origin, occ.cell_size, depth, pred.K,
+                                            cam_to_world, frame_valid=frames.valid,
+                                            band=occupancy.OBSTACLE_BAND, stride=occupancy_stride,
+                                            max_depth=map_range)
+        occ = dataclasses.replace(occ, clear=occ.clear + clear)
     boxes = detection_boxes_from_depth(depth, pred.K, cam_to_world, detections,
                                        frame_valid=frames.valid)
     frame_ids = state.frames_seen[:, None] + torch.arange(frames.valid.shape[1])

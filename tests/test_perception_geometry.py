@@ -1,6 +1,7 @@
 """Tests for perception's geometry: back-projection, BEV occupancy (on rendered houses, with the
 renderer's depth and poses as oracle perception), the Sim(3) alignment and the stage buffer."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,8 +14,9 @@ from eval.scenes.vocabulary import FLOOR
 from eval.sim import render_batch, stack_scenes
 from perception.alignment import align_stage, mean_rotation, to_world, umeyama
 from perception.backproject import backproject, backproject_pixels
-from perception.occupancy import (MIN_HITS, empty, inflate, planner_inputs, update,
-                                  update_from_depth)
+from perception import free_space
+from perception.occupancy import (MIN_HITS, OBSTACLE_BAND, empty, inflate, occupied_cells,
+                                  planner_inputs, update, update_from_depth)
 from perception.stage import StageBuffer
 from perception.types import MAX_STAGE_FRAMES, GeometryPrediction, StageFrames
 
@@ -292,6 +294,107 @@ def test_inflation_follows_the_navigable_rule():
         for b in range(2):
             dist = ndimage.distance_transform_edt(~obstacle[b].numpy())
             assert np.array_equal(got[b], dist < radius / cell + 0.5 - 1e-6), (radius, cell)
+
+
+# ------------------------------------------------------------------------------ free space
+
+
+def level_cameras(positions, yaw: float = 0.0, f: float = 80.0, size=(120, 160)):
+    """(K f32[1, T, 3, 3], cam_to_world f32[1, T, 4, 4]) of level cameras at ``positions``
+    [(x, y, z)] facing ``yaw`` (camera x right, y down, z forward)."""
+    h, w = size
+    T = len(positions)
+    K = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]]).expand(1, T, 3, 3).clone()
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = torch.tensor([[s, 0, c], [-c, 0, s], [0, -1.0, 0]])  # columns: right, down, forward
+    pose = torch.eye(4).repeat(1, T, 1, 1)
+    pose[0, :, :3, :3] = R
+    pose[0, :, :3, 3] = torch.tensor(positions, dtype=torch.float32)
+    return K, pose
+
+
+def doorway_depth(K, pose, door: float = 0.45, wall: float = 3.0, far: float = 4.5):
+    """f32[1, T, h, w]: z-depth of a room with a floor (z = 0), a ceiling (2.5 m), a wall at
+    x = ``wall`` with a door |y| < ``door`` and another wall at x = ``far`` beyond it."""
+    T = K.shape[1]
+    h, w = int(K[0, 0, 1, 2] * 2), int(K[0, 0, 0, 2] * 2)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32),
+                          torch.arange(w, dtype=torch.float32), indexing="ij")
+    cam = torch.stack([(u - K[0, 0, 0, 2]) / K[0, 0, 0, 0], (v - K[0, 0, 1, 2]) / K[0, 0, 1, 1],
+                       torch.ones_like(u)], -1)  # [h, w, 3], camera z = 1
+    out = torch.empty(1, T, h, w)
+    for t in range(T):
+        d = cam @ pose[0, t, :3, :3].T
+        p = pose[0, t, :3, 3]
+        inf = torch.full_like(u, math.inf)
+        floor = torch.where(d[..., 2] < 0, -p[2] / d[..., 2], inf)
+        ceiling = torch.where(d[..., 2] > 0, (2.5 - p[2]) / d[..., 2], inf)
+        to_wall = torch.where(d[..., 0] > 0, (wall - p[0]) / d[..., 0], inf)
+        in_door = (p[1] + to_wall * d[..., 1]).abs() < door
+        to_wall = torch.where(in_door, (far - p[0]) / d[..., 0], to_wall)
+        out[0, t] = torch.minimum(torch.minimum(floor, ceiling), to_wall)
+    return out
+
+
+def test_free_space_opens_a_doorway_and_keeps_the_wall():
+    """Stray obstacle points in a doorway (as flying pixels at its jambs leave) make an obstacle
+    of its cell; the rays seen through the door clear it, and the wall beside it stays."""
+    K, pose = level_cameras([(1.0, y, 0.88) for y in (-0.6, -0.3, 0.0, 0.3, 0.6)])
+    depth = doorway_depth(K, pose)
+    state = update_from_depth(empty(1, (60, 120), torch.tensor([[0.0, -1.5]]), 0.05), depth, K,
+                              pose, stride=2, max_depth=5.0)
+    stray = torch.tensor([[3.52, 0.02, 0.5]]).repeat(1, 15, 1)
+    state = update(state, stray, torch.ones(1, 15, dtype=torch.bool))
+    clear = free_space.clear_counts(state.shape, state.origin, 0.05, depth, K, pose,
+                                    frame_valid=None, band=OBSTACLE_BAND, stride=2,
+                                    max_depth=5.0)
+    cleared = dataclasses.replace(state, clear=clear)
+    door_cell, wall_cell = (30, 70), (46, 60)  # (i, j): (3.52, 0.02) and (3.02, 0.82)
+    assert occupied_cells(state)[0][door_cell] and occupied_cells(state)[0][wall_cell]
+    assert not occupied_cells(cleared)[0][door_cell]
+    assert occupied_cells(cleared)[0][wall_cell]
+    # no ray clears the wall beside the door (0.55 m from its centre on) or the cells within
+    # the margin before it, nor a cell past the far wall
+    assert clear[0, :19, 58:61].sum() == 0 and clear[0, 41:, 58:61].sum() == 0
+    assert clear[0, :, 90:].sum() == 0
+
+
+def test_free_space_skips_what_the_image_cannot_see_below():
+    """A level camera sees the band's bottom (0.10 m) only from about 1.08 m on (its last kept
+    row falls 0.725 per metre): no cell nearer is cleared, a low object hidden under the image
+    keeps its points, while cells ahead from there on are."""
+    K, pose = level_cameras([(1.0, 0.0, 0.88)])
+    depth = doorway_depth(K, pose)
+    clear = free_space.clear_counts((60, 120), torch.tensor([[0.0, -1.5]]), 0.05, depth, K, pose,
+                                    frame_valid=None, band=OBSTACLE_BAND, stride=2,
+                                    max_depth=5.0)[0]
+    ii, jj = torch.nonzero(clear > 0, as_tuple=True)
+    distance = torch.hypot((jj + 0.5) * 0.05 - 1.0, (ii + 0.5) * 0.05 - 1.5)
+    assert distance.min() >= (0.88 - 0.10) / 0.725 - 0.05
+    assert clear[30, 44:58].min() > 0  # x from 2.2 m to 2.9 m straight ahead
+
+
+def test_free_space_clears_no_obstacle_on_rendered_houses(rendered):
+    """On rendered houses, with true depth and with noise growing with range (sigma 0.01 +
+    0.01 z^2 m, the simulated model's): no cleared cell is a scene obstacle, and the rays clear
+    thousands of cells."""
+    scenes, f = rendered
+    S = len(scenes)
+    origin = torch.tensor([s.grid.origin for s in scenes])
+    H = max(s.grid.shape[0] for s in scenes)
+    W = max(s.grid.shape[1] for s in scenes)
+    gen = torch.Generator().manual_seed(0)
+    noisy = f["depth"] + (0.01 + 0.01 * f["depth"] ** 2) * torch.randn(
+        f["depth"].shape, generator=gen)
+    for depth in (f["depth"], noisy):
+        clear = free_space.clear_counts((H, W), origin, scenes[0].grid.cell_size, depth, f["K"],
+                                        f["pose"], frame_valid=torch.ones(S, depth.shape[1],
+                                                                          dtype=torch.bool),
+                                        band=OBSTACLE_BAND, stride=2, max_depth=5.0)
+        for b, scene in enumerate(scenes):
+            cleared = clear[b].numpy() > 0
+            assert cleared.sum() > 3000, scene.name
+            assert (cleared & padded(scene.obstacle, (H, W))).sum() == 0, scene.name
 
 
 # ------------------------------------------------------------------------------ Umeyama

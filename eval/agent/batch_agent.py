@@ -619,7 +619,8 @@ class BatchAgent:
         detected_before = sub.gssl.valid.clone()
         sub, _ = stage_update(sub, frames, pred, detections, self.kinds[index],
                               min_baseline=cfg.min_baseline, iou_threshold=cfg.iou_threshold,
-                              occupancy_stride=cfg.occupancy_stride, map_range=cfg.map_range)
+                              occupancy_stride=cfg.occupancy_stride, map_range=cfg.map_range,
+                              free_space=cfg.free_space)
         if cfg.exploration_memory:  # the paper's eta: 0.5 once detected in an earlier stage
             sub.gssl = G.mark_explored(sub.gssl, detected_before)
         sub.gssl, new_slot = G.prune(sub.gssl, sub.frames_seen, max_age=cfg.stage_max_frames)

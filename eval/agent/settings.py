@@ -46,7 +46,7 @@ class AgentSettings:
       semantic_reprojection: the floor-mask safety check (ablation: off).
       exploration_memory: entities detected in an earlier stage are discounted (the paper's
         eta: 0.5, ``PlannerParams.eta_explored``), new ones are not (ablation: off).
-      occupancy_stride, min_baseline, iou_threshold, map_range:
+      occupancy_stride, min_baseline, iou_threshold, map_range, free_space:
         ``perception.pipeline.stage_update``'s.
       collision_radius: metres; a collision marks a disc this wide where the agent tried to go.
       replan_every_step: perception, reasoning and the global plan at every step, as the peers'
@@ -78,6 +78,7 @@ class AgentSettings:
     min_baseline: float = 0.3
     iou_threshold: float = 0.15
     map_range: float = 5.0
+    free_space: bool = True
     collision_radius: float = 0.1
     replan_every_step: bool = False
 
