@@ -25,6 +25,8 @@ clear count against the obstacle points, with the floor points.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = ["CLEAR_MARGIN", "clear_counts"]
@@ -75,8 +77,9 @@ def clear_counts(shape: tuple[int, int], origin: torch.Tensor, cell_size: float,
     mid = h // (2 * stride)  # the middle row's rays give each column's horizontal heading
     heading = torch.stack([ray[0][:, :, mid], ray[1][:, :, mid]], -1)  # [B, T, w', 2]
     heading = heading / torch.linalg.vector_norm(heading, dim=-1, keepdim=True).clamp_min(1e-9)
-    # a sample per cell's width from ``near`` to the free range
-    n = int(max_depth / c) + 1
+    # a sample per cell's width from ``near`` to the free range (no column needs more than n)
+    longest = float((reach - near).nan_to_num_(0.0, 0.0, 0.0).amax()) if reach.numel() else 0.0
+    n = min(max(math.ceil(longest / c), 0), int(max_depth / c) + 1)
     d = near[..., None] + (torch.arange(n, dtype=z.dtype, device=z.device) + 0.5) * c
     keep = d < reach[..., None]  # [B, T, w', n]
     start = (centre[..., :2] - origin[:, None]) / c  # [B, T, 2], in cells from the grid corner
