@@ -4,8 +4,8 @@ per-category precision and recall under the default simulated noise.
 Each episode renders one stage (the opening 12-frame scan, then a walk: 30 frames of 160x120) in
 a procedural or ProcTHOR house; the simulated foundation model (which stands in for VGGT and
 GroundingDINO + SAM, from the renderer's ground truth with configured noise) returns geometry and
-masks; ``perception.pipeline.stage_update`` is timed on them (median of ``repeats``), the
-backends apart. Precision and recall come from ``eval.gssl_scoring`` (the scene is read only to
+masks; ``perception.pipeline.stage_update`` is timed on them (median of ``repeats``), with and
+without the free-space rays, the backends apart. Precision and recall come from ``eval.gssl_scoring`` (the scene is read only to
 score), for the default noise and for oracle perception, on the largest batch's stages.
 """
 
@@ -77,14 +77,16 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
             backend_s, (pred, det) = _timed(lambda: (geometry.predict(frames, stage),
                                                      segmentation.detect(frames, prompts, stage)), 1)
 
-            def update():
+            def update(free_space=True):
                 return stage_update(init(B, arrays.shape, origins[index], arrays.cell_size),
-                                    frames, pred, det, kinds)[0]
+                                    frames, pred, det, kinds, free_space=free_space)[0]
 
             update_s, state = _timed(update, repeats)
             if name == "default":
+                points_only_s, _ = _timed(lambda: update(free_space=False), repeats)
                 rows.append({"batch": B, "stage_update_s": update_s,
                              "per_episode_ms": 1e3 * update_s / B,
+                             "without_free_space_per_episode_ms": 1e3 * points_only_s / B,
                              "backend_per_episode_ms": 1e3 * backend_s / B})
             if B != max(batch_sizes):
                 continue  # both noise settings are scored on the same, largest batch
@@ -101,10 +103,12 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
               "backend": SimulatedGeometry().description}
     print(f"scenes: {len(scenes)} ({spec}); one stage = 30 frames of 160x120; median of {repeats}; "
           f"{torch.get_num_threads()} torch threads")
-    print("| B | stage update, ms per episode | simulated backends, ms per episode |")
-    print("|---|---|---|")
+    print("| B | stage update, ms per episode | without the free-space rays | simulated backends, "
+          "ms per episode |")
+    print("|---|---|---|---|")
     for r in rows:
-        print(f"| {r['batch']} | {r['per_episode_ms']:.1f} | {r['backend_per_episode_ms']:.1f} |")
+        print(f"| {r['batch']} | {r['per_episode_ms']:.1f} | "
+              f"{r['without_free_space_per_episode_ms']:.1f} | {r['backend_per_episode_ms']:.1f} |")
     print("\nGSSL per category (confirmed entities vs objects seen in >= 3 frames):")
     print("| category | precision (default) | recall (default) | precision (oracle) | recall (oracle) | objects |")
     print("|---|---|---|---|---|---|")

@@ -55,7 +55,6 @@ def clear_counts(shape: tuple[int, int], origin: torch.Tensor, cell_size: float,
     from .backproject import _depth_valid, _ray_terms
 
     B, T, h, w = depth.shape
-    H, W = shape
     c = cell_size
     u = torch.arange(0, w, stride, dtype=K.dtype, device=K.device)
     v = torch.arange(0, h, stride, dtype=K.dtype, device=K.device)
@@ -77,21 +76,29 @@ def clear_counts(shape: tuple[int, int], origin: torch.Tensor, cell_size: float,
     mid = h // (2 * stride)  # the middle row's rays give each column's horizontal heading
     heading = torch.stack([ray[0][:, :, mid], ray[1][:, :, mid]], -1)  # [B, T, w', 2]
     heading = heading / torch.linalg.vector_norm(heading, dim=-1, keepdim=True).clamp_min(1e-9)
+    start = (centre[..., :2] - origin[:, None]) / c  # [B, T, 2], in cells from the grid corner
+    # one episode at a time: its samples and its grid's bins stay in cache
+    return torch.stack([_cleared(near[b], reach[b], heading[b], start[b], spacing[b], shape, c,
+                                 band, max_depth) for b in range(B)])
+
+
+def _cleared(near, reach, heading, start, spacing, shape, c, band, max_depth) -> torch.Tensor:
+    """f32[H, W]: one episode's clearing rays; ``near``, ``reach`` and ``spacing`` [T, w'] per
+    column, ``heading`` [T, w', 2] its unit direction, ``start`` [T, 2] the cameras in cells."""
+    H, W = shape
     # a sample per cell's width from ``near`` to the free range (no column needs more than n)
     longest = float((reach - near).nan_to_num_(0.0, 0.0, 0.0).amax()) if reach.numel() else 0.0
     n = min(max(math.ceil(longest / c), 0), int(max_depth / c) + 1)
-    d = near[..., None] + (torch.arange(n, dtype=z.dtype, device=z.device) + 0.5) * c
-    keep = d < reach[..., None]  # [B, T, w', n]
-    start = (centre[..., :2] - origin[:, None]) / c  # [B, T, 2], in cells from the grid corner
-    j = torch.addcmul(start[..., 0, None, None], heading[..., 0, None], d, value=1 / c).floor_()
-    i = torch.addcmul(start[..., 1, None, None], heading[..., 1, None], d, value=1 / c).floor_()
+    d = near[..., None] + (torch.arange(n, dtype=near.dtype, device=near.device) + 0.5) * c
+    keep = d < reach[..., None]  # [T, w', n]
+    j = torch.addcmul(start[:, 0, None, None], heading[..., 0, None], d, value=1 / c).floor_()
+    i = torch.addcmul(start[:, 1, None, None], heading[..., 1, None], d, value=1 / c).floor_()
     keep &= (j >= 0) & (j < W) & (i >= 0) & (i < H)
-    base = (torch.arange(B, device=z.device) * (H * W)).reshape(B, 1, 1, 1)
-    cell = torch.add(j, i, alpha=W).long().add_(base).masked_fill_(~keep, B * H * W)
+    cell = torch.add(j, i, alpha=W).long().masked_fill_(~keep, H * W)
     # a sample stands for the column's rays that cross the band there: as many as a point count
     rays = (band[1] - band[0]) / (d * spacing[..., None])
-    counts = torch.bincount(cell.reshape(-1), rays.reshape(-1), minlength=B * H * W + 1)
-    return counts[:-1].view(B, H, W)
+    counts = torch.bincount(cell.reshape(-1), rays.reshape(-1), minlength=H * W + 1)
+    return counts[:-1].view(H, W)
 
 
 def _band_covered(ray: list[torch.Tensor], eye: torch.Tensor, band: tuple[float, float]

@@ -12,6 +12,7 @@ def test_bench_perception_writes_times_and_scores(tmp_path, capsys):
     result = json.loads(out.read_text())
     (row,) = result["rows"]
     assert row["batch"] == 2 and row["per_episode_ms"] > 0 and row["backend_per_episode_ms"] > 0
+    assert 0 < row["without_free_space_per_episode_ms"]
     oracle, default = result["precision_recall"]["oracle"], result["precision_recall"]["default"]
     assert oracle and set(default) <= set(oracle) | set(default)
     # oracle perception invents nothing, and finds at least as much as the noisy default overall
