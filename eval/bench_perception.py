@@ -5,8 +5,9 @@ Each episode renders one stage (the opening 12-frame scan, then a walk: 30 frame
 a procedural or ProcTHOR house; the simulated foundation model (which stands in for VGGT and
 GroundingDINO + SAM, from the renderer's ground truth with configured noise) returns geometry and
 masks; ``perception.pipeline.stage_update`` is timed on them (median of ``repeats``), with and
-without the free-space rays, the backends apart. Precision and recall come from ``eval.gssl_scoring`` (the scene is read only to
-score), for the default noise and for oracle perception, on the largest batch's stages.
+without the free-space rays, the backends apart. Precision and recall come from
+``eval.gssl_scoring`` (the scene is read only to score), for the default noise and for oracle
+perception, on the largest batch's stages.
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ def clear_counts(shape: tuple[int, int], origin: torch.Tensor, cell_size: float,
     """
     from .backproject import _depth_valid, _ray_terms
 
-    B, T, h, w = depth.shape
+    B, _, h, w = depth.shape
     c = cell_size
     u = torch.arange(0, w, stride, dtype=K.dtype, device=K.device)
     v = torch.arange(0, h, stride, dtype=K.dtype, device=K.device)

@@ -16,8 +16,8 @@ import dataclasses
 
 import torch
 
-from . import gssl as gssl_lib
 from . import free_space as free_space_lib
+from . import gssl as gssl_lib
 from . import occupancy
 from .alignment import Alignment, align_stage, to_world
 from .instances import detection_boxes_from_depth
