@@ -6,8 +6,12 @@ the new frame, reasoning, the value map and a global Eikonal solve), as the peer
 stages. Both run the same config and episodes (the reference the first
 ``reference_episodes``), measured side by side in one process; wall time includes compilation
 (or loading the kernels from the compilation cache, ``eval.cli``), reported apart from the warm
-passes of the batched agent. With ``repeats`` > 1 the warm pass and the reference alternate that
-many times and their medians are reported (runs on these machines vary by 10% or more).
+passes of the batched agent. Each loop builds its agent once: the warm passes run on the agent of
+the first, as a long run's episodes do, so they compile and trace nothing again (a fresh agent
+would, about 3 s of a 48-episode pass on this CPU). Every pass must give the first pass's records
+(slots, maps and random streams are reset per episode); a pass that does not is an error. With
+``repeats`` > 1 the warm pass and the reference alternate that many times and their medians are
+reported (runs on these machines vary by 10% or more).
 """
 from __future__ import annotations
 
@@ -30,12 +34,15 @@ from eval.sim import stack_scenes
 __all__ = ["run"]
 
 
-def _episodes_per_hour(cfg, scenes, arrays, jobs, batch_size, settings) -> tuple[float, list]:
+def _agent(cfg, scenes, arrays, batch_size, settings) -> BatchAgent:
     from perception.backends import make_backends
 
     geometry, segmentation = make_backends(backend_specs(cfg))
-    agent = BatchAgent(scenes, arrays, settings, geometry, segmentation,
-                       make_reasoner_from_config(cfg), batch_size)
+    return BatchAgent(scenes, arrays, settings, geometry, segmentation,
+                      make_reasoner_from_config(cfg), batch_size)
+
+
+def _episodes_per_hour(agent: BatchAgent, jobs) -> tuple[float, list]:
     records = []
     with tempfile.TemporaryDirectory() as out:
         files = RunFiles(out, "bench")
@@ -46,6 +53,15 @@ def _episodes_per_hour(cfg, scenes, arrays, jobs, batch_size, settings) -> tuple
         wall = time.perf_counter() - t
         files.close()
     return 3600.0 * len(jobs) / wall, records
+
+
+def _same_records(loop: str, first: list[dict], again: list[dict]) -> None:
+    """Raise unless a pass gave the first pass's records (in any order)."""
+    key = lambda x: (x["scene_id"], x["episode_id"])  # noqa: E731
+    if sorted(first, key=key) != sorted(again, key=key):
+        raise RuntimeError(f"bench eval: a {loop} pass on the same agent gave other records than "
+                           "its first pass; an episode's result must not depend on what ran "
+                           "before it")
 
 
 def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-results/eval.json"),
@@ -60,14 +76,18 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
     arrays = stack_scenes(scenes)
     jobs, _ = build_jobs(scenes, cfg)
     settings = settings_from_config(cfg)
-    cold, records = _episodes_per_hour(cfg, scenes, arrays, jobs, r.batch_size, settings)
-    reference_settings = dataclasses.replace(settings, replan_every_step=True)
-    warm_runs, ref_runs = [], []
+    batched = _agent(cfg, scenes, arrays, r.batch_size, settings)
+    reference = _agent(cfg, scenes, arrays, 1, dataclasses.replace(settings, replan_every_step=True))
+    cold, records = _episodes_per_hour(batched, jobs)
+    warm_runs, ref_runs, ref_records = [], [], None
     for _ in range(repeats):
-        warm_runs.append(_episodes_per_hour(cfg, scenes, arrays, jobs, r.batch_size, settings)[0])
-        ref, ref_records = _episodes_per_hour(cfg, scenes, arrays, jobs[:reference_episodes], 1,
-                                              reference_settings)
+        warm, again = _episodes_per_hour(batched, jobs)
+        _same_records("batched", records, again)
+        ref, ref_again = _episodes_per_hour(reference, jobs[:reference_episodes])
+        _same_records("reference", ref_records or ref_again, ref_again)
+        warm_runs.append(warm)
         ref_runs.append(ref)
+        ref_records = ref_again
     warm, ref = float(np.median(warm_runs)), float(np.median(ref_runs))
     row = {
         "machine": f"{platform.processor() or platform.machine()}, {platform.node()}",

@@ -80,14 +80,17 @@ class StageBuffer:
             raise ValueError(f"frame fields {sorted(frame)} differ from the stage's "
                              f"{sorted(self._data)}")
         b = active.nonzero().flatten()
-        pairs = list(zip(b.tolist(), self.count[b].tolist()))
+        slot = self.count[b]
         for k, v in frame.items():
             if v.shape[1:] != self._data[k].shape[2:]:
                 raise ValueError(f"frame field {k!r} has shape {tuple(v.shape)}, the stage holds "
                                  f"{tuple(self._data[k].shape[2:])} per episode")
-            # one copy per episode: half the time of gathering the rows and scattering them
-            for episode, slot in pairs:
-                self._data[k][episode, slot].copy_(v[episode])
+            if v.device.type == "cpu" and self._data[k].device.type == "cpu":
+                # numpy's indexed copy, one thread: torch's copies of these small frames wake
+                # its thread pool each time, several times slower between the JAX steps
+                self._data[k].numpy()[b.numpy(), slot.numpy()] = v.numpy()[b.numpy()]
+            else:
+                self._data[k][b, slot] = v[b].to(self._data[k])
         self.count[b] += 1
 
     def latest(self, episode: int, name: str, n: int) -> torch.Tensor:

@@ -223,6 +223,17 @@ def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
     assert "warm batched / reference" in capsys.readouterr().out
 
 
+def test_bench_eval_refuses_a_pass_whose_records_differ_from_the_first():
+    from eval.bench_eval import _same_records
+
+    first = [{"scene_id": "a", "episode_id": "0", "spl": 0.5},
+             {"scene_id": "a", "episode_id": "1", "spl": 0.25}]
+    _same_records("batched", first, first[::-1])  # the order episodes finish in may differ
+    changed = [first[0], {**first[1], "spl": 0.3}]
+    with pytest.raises(RuntimeError, match="batched pass on the same agent gave other records"):
+        _same_records("batched", first, changed)
+
+
 def test_a_failing_chat_server_falls_back_to_the_prior_and_the_record_says_so(tmp_path):
     import http.server
     import threading

@@ -240,7 +240,7 @@ class BatchAgent:
                 if s is not None and s.phase != NAVIGATE and bool(self.buffer.full[b])]
         if full:
             self._perceive(full)
-        poses = np.asarray(self.sim.pose, np.float32)
+        poses = self._world_poses()
         local = self._local(poses)
         plan = None
         self._blocked_plan = np.zeros(self.B, bool)
@@ -353,7 +353,7 @@ class BatchAgent:
         self.buffer.add(torch.from_numpy(o.rgb), torch.from_numpy(o.camera_pose), active,
                         depth=torch.from_numpy(o.depth), category=torch.from_numpy(o.category),
                         instance=torch.from_numpy(o.instance), K=torch.from_numpy(o.K))
-        poses = np.asarray(self.sim.pose, np.float32)
+        poses = self._world_poses()
         local = self._local(poses)
         collided = np.asarray(self.sim.collided)
         done = np.asarray(self.sim.done)
@@ -452,7 +452,7 @@ class BatchAgent:
         obstacle = obstacle.numpy() | self.collision[rows]
         self.occupied[rows] = occupancy.occupied_cells(sub.occupancy).numpy()
         self.obstacle[rows], self.unknown[rows] = obstacle, unknown.numpy()
-        poses = self._local(np.asarray(self.sim.pose, np.float32))[rows]
+        poses = self._local(self._world_poses())[rows]
         decided = self._decide(rows, poses)
         scores = torch.full(self.perception.gssl.score.shape, math.nan)
         scored = torch.zeros_like(scores, dtype=torch.bool)
@@ -717,6 +717,11 @@ class BatchAgent:
 
     def _corner(self, b: int) -> np.ndarray:
         return self.corner[self.slots[b].job.scene_index]
+
+    def _world_poses(self) -> np.ndarray:
+        """f32[B, 3]: every slot's (x, y, yaw), as ``SimState.pose`` but on the host arrays (no
+        JAX dispatch)."""
+        return np.concatenate([self.sim.position, self.sim.yaw[:, None]], -1).astype(np.float32)
 
     def _local(self, poses: np.ndarray) -> np.ndarray:
         """Poses f32[B, 3] in each slot's map frame (free slots unchanged)."""
