@@ -123,8 +123,9 @@ def _map_rows(state, fn):
     return dataclasses.replace(state, **changes)
 
 
-def select_rows(state: PerceptionState, rows: torch.Tensor) -> PerceptionState:
-    """The episodes ``rows`` i64[E] of ``state``, as a new E-episode state (copies)."""
+def select_rows(state, rows: torch.Tensor):
+    """The episodes ``rows`` i64[E] of ``state``, as a new E-episode state (copies); ``state`` a
+    ``PerceptionState`` or one of its parts (its ``OccupancyMap``, its ``GSSL``)."""
     return _map_rows(state, lambda t: t[rows])
 
 

@@ -447,10 +447,10 @@ class BatchAgent:
             rows = [b for b in rows if self.slots[b] is not None]  # less those it failed
             if not rows:
                 return
-        sub = select_rows(self.perception, torch.tensor(rows))
-        obstacle, unknown, _ = occupancy.planner_inputs(sub.occupancy, cfg.protocol.agent_radius)
+        seen = select_rows(self.perception.occupancy, torch.tensor(rows))
+        obstacle, unknown, _ = occupancy.planner_inputs(seen, cfg.protocol.agent_radius)
         obstacle = obstacle.numpy() | self.collision[rows]
-        self.occupied[rows] = occupancy.occupied_cells(sub.occupancy).numpy()
+        self.occupied[rows] = occupancy.occupied_cells(seen).numpy()
         self.obstacle[rows], self.unknown[rows] = obstacle, unknown.numpy()
         poses = self._local(self._world_poses())[rows]
         decided = self._decide(rows, poses)
@@ -472,7 +472,7 @@ class BatchAgent:
         rows, poses = [rows[k] for k in keep], poses[keep]
         headings, explore, goal, use_goal = (np.array(x, dtype) for x, dtype in zip(
             zip(*(aims[b] for b in rows)), (np.float32, np.float32, np.float32, bool)))
-        entities = G.to_entities(select_rows(self.perception, torch.tensor(rows)).gssl,
+        entities = G.to_entities(select_rows(self.perception.gssl, torch.tensor(rows)),
                                  cfg.planner_entities)
         goals, has_goal, fields = self.planner.stage(self.obstacle[rows], self.unknown[rows],
                                                      entities, poses, headings, explore, goal,
