@@ -113,7 +113,9 @@ class StageBuffer:
         Returns:
           (frames, observations): ``StageFrames`` of the E taken episodes (in batch order) with
           T = the most frames any of them holds (``valid`` marks each episode's own; missing frames
-          are zeros), and the other added fields as [E, T, ...] tensors.
+          are zeros), and the other added fields as [E, T, ...] tensors. For one episode they
+          are views of the buffer (no copy): read them before the next ``add``, which reuses
+          its frames.
 
         Raises:
           ValueError: nothing was added since the last take or reset, or no episode is taken.
@@ -126,7 +128,11 @@ class StageBuffer:
             raise ValueError("take: no episode selected")
         count = self.count[rows]
         T = max(int(count.max()), 1)
-        data = {k: v[rows, :T] for k, v in self._data.items()}
+        if rows.numel() == 1:
+            r = int(rows[0])
+            data = {k: v[r:r + 1, :T] for k, v in self._data.items()}
+        else:
+            data = {k: v[rows, :T] for k, v in self._data.items()}
         device = data["rgb"].device
         valid = (torch.arange(T)[None, :] < count[:, None]).to(device)
         frames = StageFrames(rgb=data.pop("rgb"), cam_to_world=data.pop("cam_to_world"),
