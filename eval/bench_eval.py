@@ -83,11 +83,11 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
     for _ in range(repeats):
         warm, again = _episodes_per_hour(batched, jobs)
         _same_records("batched", records, again)
-        ref, ref_again = _episodes_per_hour(reference, jobs[:reference_episodes])
-        _same_records("reference", ref_records or ref_again, ref_again)
+        ref, again = _episodes_per_hour(reference, jobs[:reference_episodes])
+        ref_records = ref_records or again  # its first pass compiles the reference's kernels
+        _same_records("reference", ref_records, again)
         warm_runs.append(warm)
         ref_runs.append(ref)
-        ref_records = ref_again
     warm, ref = float(np.median(warm_runs)), float(np.median(ref_runs))
     row = {
         "machine": f"{platform.processor() or platform.machine()}, {platform.node()}",
