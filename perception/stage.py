@@ -81,6 +81,7 @@ class StageBuffer:
                              f"{sorted(self._data)}")
         b = active.nonzero().flatten()
         slot = self.count[b]
+        b_np, slot_np = b.numpy(), slot.numpy()
         for k, v in frame.items():
             if v.shape[1:] != self._data[k].shape[2:]:
                 raise ValueError(f"frame field {k!r} has shape {tuple(v.shape)}, the stage holds "
@@ -88,7 +89,7 @@ class StageBuffer:
             if v.device.type == "cpu" and self._data[k].device.type == "cpu":
                 # numpy's indexed copy, one thread: torch's copies of these small frames wake
                 # its thread pool each time, several times slower between the JAX steps
-                self._data[k].numpy()[b.numpy(), slot.numpy()] = v.numpy()[b.numpy()]
+                self._data[k].numpy()[b_np, slot_np] = v.numpy()[b_np]
             else:
                 self._data[k][b, slot] = v[b].to(self._data[k])
         self.count[b] += 1
