@@ -98,10 +98,11 @@ agent:
   trajectory_samples: 12     # kept for the report; 0: none
 
 run:
-  scenes: procedural         # procedural, or a folder of ProcTHOR house JSON files
+  scenes: procedural         # procedural[:N], ProcTHOR houses (.json, .jsonl[.gz], a folder), scenes, meshes
   asset_db: null             # ProcTHOR asset-database.json
   num_scenes: 10
   episodes: 100
+  episodes_file: null        # a Habitat ObjectNav json.gz (or folder) to run instead of sampling
   seed: 0
   batch_size: 8              # episodes simulated at once
   out: runs/default

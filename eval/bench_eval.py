@@ -25,34 +25,38 @@ from pathlib import Path
 import numpy as np
 
 from eval.agent import BatchAgent
-from eval.config import EvalConfig, backend_specs
-from eval.run_eval import build_jobs, make_reasoner_from_config, settings_from_config
-from eval.scene_sources import load_scenes
+from eval.config import EvalConfig, backend_specs, protocol_of
+from eval.episode_feed import EpisodeFeed, ordered_keys
+from eval.run_eval import make_reasoner_from_config, plan_run, settings_from_config
+from eval.scene_catalog import open_catalog
 from eval.scheduler import RunFiles, Scheduler
-from eval.sim import stack_scenes
 
 __all__ = ["run"]
 
 
-def _agent(cfg, scenes, arrays, batch_size, settings) -> BatchAgent:
+def _agent(cfg, batch_size, settings) -> BatchAgent:
     from perception.backends import make_backends
 
     geometry, segmentation = make_backends(backend_specs(cfg))
-    return BatchAgent(scenes, arrays, settings, geometry, segmentation,
-                      make_reasoner_from_config(cfg), batch_size)
+    return BatchAgent(settings, geometry, segmentation, make_reasoner_from_config(cfg),
+                      batch_size)
 
 
-def _episodes_per_hour(agent: BatchAgent, jobs) -> tuple[float, list]:
+def _episodes_per_hour(agent: BatchAgent, catalog, plans, cfg, keys) -> tuple[float, list]:
+    """Run the episodes ``keys`` of ``plans``; (episodes per hour, their records)."""
     records = []
+    all_keys = ordered_keys(plans)
+    feed = EpisodeFeed(catalog, plans, agent.pool, cfg.run.seed, protocol_of(cfg),
+                       done=set(all_keys) - set(keys))
     with tempfile.TemporaryDirectory() as out:
         files = RunFiles(out, "bench")
-        scheduler = Scheduler(agent, jobs, files, checkpoint_every=10 ** 9,
+        scheduler = Scheduler(agent, feed, files, checkpoint_every=10 ** 9,
                               on_record=records.append)
         t = time.perf_counter()
         scheduler.run()
         wall = time.perf_counter() - t
         files.close()
-    return 3600.0 * len(jobs) / wall, records
+    return 3600.0 * len(records) / wall, records
 
 
 def _same_records(loop: str, first: list[dict], again: list[dict]) -> None:
@@ -71,19 +75,19 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
     if repeats < 1:
         raise ValueError(f"bench eval: repeats must be at least 1, got {repeats}")
     r = cfg.run
-    scenes, _ = load_scenes(r.scenes, asset_db=r.asset_db, num_scenes=r.num_scenes, seed=r.seed,
-                            skip_bad=True)
-    arrays = stack_scenes(scenes)
-    jobs, _ = build_jobs(scenes, cfg)
+    catalog = open_catalog(r.scenes, asset_db=r.asset_db, num_scenes=r.num_scenes, seed=r.seed)
+    plans, _ = plan_run(catalog, cfg)
+    jobs = ordered_keys(plans)
     settings = settings_from_config(cfg)
-    batched = _agent(cfg, scenes, arrays, r.batch_size, settings)
-    reference = _agent(cfg, scenes, arrays, 1, dataclasses.replace(settings, replan_every_step=True))
-    cold, records = _episodes_per_hour(batched, jobs)
+    batched = _agent(cfg, r.batch_size, settings)
+    reference = _agent(cfg, 1, dataclasses.replace(settings, replan_every_step=True))
+    run = lambda agent, keys: _episodes_per_hour(agent, catalog, plans, cfg, keys)  # noqa: E731
+    cold, records = run(batched, jobs)
     warm_runs, ref_runs, ref_records = [], [], None
     for _ in range(repeats):
-        warm, again = _episodes_per_hour(batched, jobs)
+        warm, again = run(batched, jobs)
         _same_records("batched", records, again)
-        ref, again = _episodes_per_hour(reference, jobs[:reference_episodes])
+        ref, again = run(reference, jobs[:reference_episodes])
         ref_records = ref_records or again  # its first pass compiles the reference's kernels
         _same_records("reference", ref_records, again)
         warm_runs.append(warm)
@@ -91,7 +95,7 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
     warm, ref = float(np.median(warm_runs)), float(np.median(ref_runs))
     row = {
         "machine": f"{platform.processor() or platform.machine()}, {platform.node()}",
-        "scenes": r.scenes, "episodes": len(jobs), "batch_size": r.batch_size,
+        "scenes": r.scenes, "episodes": len(records), "batch_size": r.batch_size,
         "repeats": repeats,
         "episodes_per_hour": {"batched_cold": cold, "batched_warm": warm, "reference": ref},
         "runs": {"batched_warm": warm_runs, "reference": ref_runs},
@@ -101,7 +105,7 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
         "success": {"batched": float(np.mean([x["success"] for x in records])),
                     "reference": float(np.mean([x["success"] for x in ref_records]))},
     }
-    print(f"{len(jobs)} episodes of {r.scenes}, batch {r.batch_size}; reference: "
+    print(f"{len(records)} episodes of {r.scenes}, batch {r.batch_size}; reference: "
           f"{len(ref_records)} episodes, one at a time, everything recomputed every step"
           + (f"; medians of {repeats} alternating passes" if repeats > 1 else ""))
     print("| loop | episodes per hour | mean steps | SR |")

@@ -12,6 +12,12 @@ DEFAULT_PROCTHOR = REPO.parent / "shared" / "scenes" / "procthor"
 DEFAULT_ASSET_DB = DEFAULT_PROCTHOR / "asset-database.json"
 
 
+def bench_scale_sources() -> tuple[str, ...]:
+    from .bench_scale import DEFAULT_SOURCES
+
+    return DEFAULT_SOURCES
+
+
 def _scene_source_args(p: argparse.ArgumentParser, default: str | None = "procedural") -> None:
     kw = {"default": default} if default is not None else {}
     p.add_argument("--scenes" if default is not None else "scenes", **kw,
@@ -29,6 +35,9 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--asset-db", type=Path, help="ProcTHOR asset database (default: "
                    f"{DEFAULT_ASSET_DB} for ProcTHOR scenes)")
     p.add_argument("--episodes", type=int, help="episodes in all")
+    p.add_argument("--episodes-file", type=Path,
+                   help="run the episodes of a Habitat ObjectNav json.gz (or a folder of them) "
+                        "instead of sampling --episodes")
     p.add_argument("--seed", type=int, help="the run's seed (episodes and noise)")
     p.add_argument("--batch-size", type=int, help="episode slots simulated at once")
     p.add_argument("--out", type=Path, help="output folder")
@@ -40,8 +49,11 @@ def _load_run_config(args: argparse.Namespace):
     """The config: the file, then the flags (as run.* keys), then the key=value overrides."""
     from .config import load_config
 
+    if getattr(args, "episodes_file", None) is not None and args.episodes is not None:
+        raise ValueError("give --episodes or --episodes-file, not both")
     flags = {"scenes": args.scenes, "episodes": args.episodes, "seed": args.seed,
-             "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db}
+             "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db,
+             "episodes_file": getattr(args, "episodes_file", None)}
     overrides = [f"run.{k}={v}" for k, v in flags.items() if v is not None]
     cfg = load_config(args.config, overrides + list(args.overrides))
     if cfg.run.scenes.split(":")[0] != "procedural" and cfg.run.asset_db is None \
@@ -88,6 +100,17 @@ def _parser() -> argparse.ArgumentParser:
                     help="YAML of named override lists (default: configs/ablations.yaml)")
     ab.add_argument("--only", default=None, help="comma-separated ablation names to run")
     ab.add_argument("--resume", action="store_true", help="continue each ablation's run")
+    sc = bench_sub.add_parser("scale", help="time to first episode, episodes per hour and "
+                              "peak memory on 10 to 1,000 houses")
+    sc.add_argument("--sources", default=",".join(bench_scale_sources()),
+                    help="comma-separated --scenes specs; procthor-dev: the ProcTHOR dev "
+                         "houses (default: %(default)s)")
+    sc.add_argument("--episodes", type=int, default=48, help="episodes per source")
+    sc.add_argument("--batch-size", type=int, default=8)
+    sc.add_argument("--seed", type=int, default=0)
+    sc.add_argument("--procthor", type=Path, default=DEFAULT_PROCTHOR)
+    sc.add_argument("--out", type=Path, default=Path("bench-results/scale"))
+    sc.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     b = bench_sub.add_parser("eval", help="episodes per hour: the batched agent against the "
                              "sequential reference loop")
     _run_args(b)
@@ -95,6 +118,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="episodes the sequential reference loop runs")
     b.add_argument("--repeats", type=int, default=1,
                    help="warm and reference passes, alternating; medians are reported")
+
+    episodes = sub.add_parser("episodes", help="fixed episode sets")
+    episodes_sub = episodes.add_subparsers(dest="action", required=True)
+    g = episodes_sub.add_parser("generate", help="sample a run's episodes into a Habitat "
+                                "ObjectNav json.gz (mvpnav eval --episodes-file runs them)")
+    _run_args(g)
+    g.set_defaults(out=None)
 
     scenes = sub.add_parser("scenes", help="look at, generate and convert houses")
     scenes_sub = scenes.add_subparsers(dest="action", required=True)
@@ -189,6 +219,11 @@ def _run(args: argparse.Namespace) -> int:
             from .bench_eval import run as bench_eval
 
             bench_eval(cfg, args.reference_episodes, repeats=args.repeats)
+    elif args.command == "bench" and args.target == "scale":
+        from . import bench_scale
+
+        bench_scale.run(args.sources.split(","), args.episodes, args.batch_size, args.seed,
+                        args.out, args.procthor, list(args.overrides))
     elif args.command == "bench" and args.target == "kernels":
         from mvpnav_jax import configure_host_devices
 
@@ -202,6 +237,14 @@ def _run(args: argparse.Namespace) -> int:
         run = importlib.import_module(f".bench_{args.target}", __package__).run
         sizes = tuple(int(b) for b in args.batch_sizes.split(","))
         run(args.scenes, args.asset_db, args.num_scenes, sizes, args.repeats, args.out)
+    elif args.command == "episodes":
+        from .episode_commands import generate
+
+        if args.out is None:
+            raise ValueError("mvpnav episodes generate needs --out FILE.json.gz")
+        out = args.out
+        args.out = None
+        generate(_load_run_config(args), out)
     elif args.command == "scenes":
         from . import scene_commands as sc
 

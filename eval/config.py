@@ -210,6 +210,8 @@ class RunConfig:
       scenes: "procedural" or a folder of ProcTHOR house JSON files.
       asset_db: ProcTHOR's ``asset-database.json`` (needed for ProcTHOR houses), or None.
       num_scenes: houses; episodes: episodes in all; seed: the run's seed.
+      episodes_file: a Habitat ObjectNav ``json.gz`` (or a folder of per-scene files) whose
+        episodes run instead of ``episodes`` sampled ones; None: sample.
       batch_size: episodes simulated at once (slots of the continuous batch).
       out: the output folder; checkpoint_every: finished episodes between checkpoints.
     """
@@ -218,6 +220,7 @@ class RunConfig:
     asset_db: str | None = None
     num_scenes: int = 10
     episodes: int = 100
+    episodes_file: str | None = None
     seed: int = 0
     batch_size: int = 8
     out: str = "runs/default"

@@ -46,6 +46,7 @@ __all__ = [
     "goals_key",
     "write_objectnav",
     "read_objectnav",
+    "read_episodes",
 ]
 
 
@@ -327,3 +328,24 @@ def read_objectnav(path, *, floor_height: float = 0.0) -> tuple[list[Episode], d
             continue  # an empty goal list no episode uses says nothing
         goals[key] = _read_goals(r, entries, key, scene_id, category, floor_height)
     return episodes, goals
+
+
+def read_episodes(path) -> list[Episode]:
+    """The episodes of a Habitat ObjectNav file, or of every ``*.json.gz`` / ``*.json`` file in a
+    folder (habitat-lab's per-scene ``content/`` layout), in file name order.
+
+    Raises:
+      FileNotFoundError: no such file or folder, or a folder without episode files.
+      ValueError: as :func:`read_objectnav`, naming the file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"--episodes-file {str(path)!r}: no such file or folder")
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.is_file()
+                       and p.name.endswith((".json.gz", ".json")))
+        if not files:
+            raise FileNotFoundError(f"--episodes-file {str(path)!r}: no .json.gz episode files")
+    else:
+        files = [path]
+    return [ep for f in files for ep in read_objectnav(f)[0]]

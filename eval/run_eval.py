@@ -1,33 +1,35 @@
 """``mvpnav eval``: a config in, a folder of results out (episodes.jsonl, summary.json, report.md,
 plots), resumable.
 
-The run: load the scenes (malformed houses are recorded, not fatal), sample the episodes
-(Habitat-style, per scene, interleaved so that a prefix of the list spreads over the houses),
-build the perception and reasoning backends and the ``BatchAgent``, and let the ``Scheduler``
-run every episode not finished yet. A scene where no episode can be sampled is recorded as an
-error as well. Each record says which backends stood in for which foundation models.
+The run: open the scenes as a catalog (names only; a house is converted when its first episode
+is due, ``eval.episode_feed``), plan each house's episodes (sampled, spread over the houses, or a
+fixed episode file), build the perception and reasoning backends and the ``BatchAgent``, and let
+the ``Scheduler`` run every episode not finished yet, house by house. A malformed house, or one
+where no episode can be sampled, is recorded as an error. Each record says which backends stood
+in for which foundation models.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
-from eval.agent import AgentSettings, BatchAgent, EpisodeJob
+from eval.agent import AgentSettings, BatchAgent
 from eval.config import (EvalConfig, backend_specs, config_to_dict, planner_params, protocol_of)
-from eval.episodes import EpisodeSamplingError, goal_set, sample_episodes
+from eval.episode_feed import EpisodeFeed, HousePlan, plan_from_file, plan_sampled
+from eval.episodes import goal_set
+from eval.habitat_io import read_episodes
 from eval.progress import Progress
 from eval.report import (plot_per_category, plot_trajectories, plot_value_layers, results_table,
                          summarize, trajectory_sample, write_report, write_summary)
-from eval.scene_sources import load_scenes
-from eval.scheduler import RunFiles, Scheduler, episode_seed
-from eval.sim import stack_scenes
+from eval.scene_catalog import open_catalog
+from eval.scheduler import RunFiles, Scheduler
 
-__all__ = ["settings_from_config", "make_reasoner_from_config", "build_jobs", "run_eval"]
+__all__ = ["settings_from_config", "make_reasoner_from_config", "plan_run", "run_eval"]
 
 
 def settings_from_config(cfg: EvalConfig) -> AgentSettings:
@@ -56,49 +58,23 @@ def make_reasoner_from_config(cfg: EvalConfig):
     return make_reasoner(name, judge=judge)
 
 
-def build_jobs(scenes, cfg: EvalConfig) -> tuple[list[EpisodeJob], list[dict]]:
-    """``run.episodes`` episodes over the scenes, and an error record per scene without any.
-
-    Each scene gets ``ceil(episodes / scenes)`` episodes (seeded by the run's seed and the
-    scene); the list takes the scenes' first episodes in turn, then their second, and so on."""
-    proto = protocol_of(cfg)
-    n = cfg.run.episodes
-    per_scene = math.ceil(n / max(len(scenes), 1))
-    lists, errors = [], []
-    for k, scene in enumerate(scenes):
-        try:
-            eps = sample_episodes(scene, per_scene, cfg.run.seed, min_geodesic=proto.min_geodesic,
-                                  max_geodesic=proto.max_geodesic,
-                                  view_point_radius=proto.view_point_radius)
-        except EpisodeSamplingError as e:
-            errors.append(error_record(scene.name, f"no episodes: {e.reason}"))
-            eps = []
-        lists.append([(k, ep) for ep in eps])
-    jobs = []
-    for rank in range(per_scene):
-        for eps in lists:
-            if rank < len(eps) and len(jobs) < n:
-                k, ep = eps[rank]
-                key = f"{ep.scene_id}/{ep.episode_id}"
-                jobs.append(EpisodeJob(key, ep, k, episode_seed(cfg.run.seed, key)))
-    return jobs, errors
+def plan_run(catalog, cfg: EvalConfig) -> tuple[list[HousePlan], list[dict]]:
+    """What each house of ``catalog`` runs: ``run.episodes`` sampled episodes spread over the
+    houses (``plan_sampled``), or the episodes of ``run.episodes_file``; and an error record for
+    each file episode whose house is not in the catalog."""
+    if cfg.run.episodes_file is None:
+        return plan_sampled(catalog.names(), cfg.run.episodes), []
+    episodes = read_episodes(cfg.run.episodes_file)
+    return plan_from_file(catalog.names(), episodes)
 
 
-def error_record(scene_id: str, error: str) -> dict:
-    """The record of a scene that yielded no episode (malformed, or nothing to sample)."""
-    return {"episode_id": "-", "scene_id": scene_id, "object_category": None, "success": None,
-            "spl": None, "soft_spl": None, "distance_to_goal": None, "num_steps": None,
-            "path_length": None, "geodesic_distance": None, "collisions": None,
-            "stop_reason": "error", "error": error, "fallbacks": []}
-
-
-def _fingerprint(cfg: EvalConfig, jobs) -> str:
+def _fingerprint(cfg: EvalConfig, keys) -> str:
     """What fixes a run's results: the config less where it is written and its batch size (an
     episode's result does not depend on it), and the episode list."""
     d = config_to_dict(cfg)
     for key in ("out", "batch_size", "checkpoint_every"):
         d["run"].pop(key, None)
-    return json.dumps({"config": d, "jobs": [j.key for j in jobs]}, sort_keys=True)
+    return json.dumps({"config": d, "jobs": list(keys)}, sort_keys=True)
 
 
 def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
@@ -116,72 +92,90 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
         raise FileExistsError(f"{out} already holds a run (episodes.jsonl); pass --resume to "
                               "continue it or choose another --out")
     run = cfg.run
-    scenes, problems = load_scenes(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
-                                   seed=run.seed, skip_bad=True)
-    errors = [error_record(p.name, f"malformed scene ({p.source}): {p.error}") for p in problems]
-    jobs, sampling_errors = build_jobs(scenes, cfg)
-    errors += sampling_errors
-    if not jobs:
-        raise ValueError(f"no episode to run from --scenes {run.scenes!r}: "
-                         + "; ".join(e["error"] for e in errors))
-    files = RunFiles(out, _fingerprint(cfg, jobs))
+    started = time.perf_counter()
+    catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
+                           seed=run.seed)
+    plans, errors = plan_run(catalog, cfg)
+    if not plans:
+        raise ValueError(f"no episode to run from --scenes {run.scenes!r}"
+                         + "".join(f"; {e['error']}" for e in errors[:3]))
     geometry, segmentation = make_backends(backend_specs(cfg))
     reasoner = make_reasoner_from_config(cfg)
     settings = settings_from_config(cfg)
-    agent = BatchAgent(scenes, stack_scenes(scenes), settings, geometry, segmentation, reasoner,
-                       run.batch_size)
-    sample = range(min(cfg.agent.trajectory_samples, len(jobs)))
-    scheduler = Scheduler(agent, jobs, files, checkpoint_every=run.checkpoint_every,
+    agent = BatchAgent(settings, geometry, segmentation, reasoner, run.batch_size)
+    feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg))
+    files = RunFiles(out, _fingerprint(cfg, feed.keys + [f"{e['scene_id']}/{e['episode_id']}"
+                                                         for e in errors]))
+    sample = feed.keys[:cfg.agent.trajectory_samples]
+    scheduler = Scheduler(agent, feed, files, checkpoint_every=run.checkpoint_every,
                           sample=sample)
     kept = scheduler.restore() if resume else []
     have = {(r["scene_id"], r["episode_id"]) for r in kept}
     for e in errors:
         if (e["scene_id"], e["episode_id"]) not in have:
             files.append(e)
-    bar = Progress(len(jobs), stream=stream, already_done=int(scheduler.finished.sum()))
-    if progress:
-        scheduler.on_record = bar.update
+    bar = Progress(len(feed.keys), stream=stream, already_done=int(scheduler.finished.sum()))
+    first = []
+
+    def on_record(record):
+        if not first:
+            first.append(time.perf_counter() - started)
+        bar.update(record) if progress else None
+
+    scheduler.on_record = on_record
     try:
         scheduler.run()
     finally:
         if progress:
             bar.close()
         files.close()
+    wall = time.perf_counter() - started
     notes = {"geometry": geometry.description, "segmentation": segmentation.description,
              "reasoning": getattr(reasoner, "description", reasoner.name),
              "map": "each episode's map spans its scene's raster grid (the house's bounding box, "
                     "not its contents)"}
     summary = summarize(files.read_records(), protocol_of(cfg).as_dict(), config_to_dict(cfg),
                         notes)
+    ran = int(scheduler.finished.sum()) - len(kept)
+    summary["run"] = {
+        "wall_s": wall, "episodes_run": ran,
+        "episodes_per_hour": 3600.0 * ran / wall if wall > 0 else None,
+        "first_record_s": first[0] if first else None,
+        "houses": len(catalog), "houses_loaded": agent.pool.loads,
+        "scene_cache": {"hits": catalog.cache_hits, "misses": catalog.cache_misses},
+        "pool": {"slots": agent.pool.capacity, "shapes": [list(x) for x in agent.pool.shapes]},
+        "compilations": {"step per pool shape": dict(agent.traces),
+                         "stage solver crop shapes": sorted("x".join(map(str, k))
+                                                            for k in agent.planner._stages)},
+    }
     write_summary(out, summary)
-    write_report(out, summary, _plots(files, summary, scenes, jobs, sample, cfg))
+    write_report(out, summary, _plots(files, summary, catalog, sample, cfg))
     return summary
 
 
-def _plots(files: RunFiles, summary: dict, scenes, jobs, sample, cfg: EvalConfig) -> dict:
-    """The report's figures from the kept samples."""
+def _plots(files: RunFiles, summary: dict, catalog, sample, cfg: EvalConfig) -> dict:
+    """The report's figures from the kept samples (their houses loaded again: from the disk
+    cache, usually)."""
     out = files.out
     plots_dir = out / "plots"
     plots_dir.mkdir(exist_ok=True)
     plots = {"SR and SPL per category": plot_per_category(plots_dir / "per_category.png", summary)}
-    records = {(r["scene_id"], r["episode_id"]): r for r in files.read_records()}
+    records = {f"{r['scene_id']}/{r['episode_id']}": r for r in files.read_records()}
     panels, layers = [], []
     radius = protocol_of(cfg).view_point_radius
-    for k in sample:
-        job = jobs[k]
-        path = files.sample_path(job.key)
-        if not path.exists():
+    for key in sample:
+        path = files.sample_path(key)
+        r = records.get(key)
+        if not path.exists() or r is None:
             continue
         data = np.load(path)
-        scene = scenes[job.scene_index]
-        r = records.get((job.episode.scene_id, job.episode.episode_id), {})
+        scene = catalog.load(catalog.index(r["scene_id"]))
         verdict = "success" if r.get("success") else "failure"
-        title = f"{job.episode.object_category}: {verdict}, SPL {r.get('spl', 0):.2f}"
-        goals = goal_set(scene, job.episode.object_category, radius).view_points
+        title = f"{r['object_category']}: {verdict}, SPL {r.get('spl', 0):.2f}"
+        goals = goal_set(scene, r["object_category"], radius).view_points
         panels.append(trajectory_sample(scene, data["trajectory"], goals, title))
         if len(layers) < cfg.agent.value_map_snapshots and "snapshot_total" in data:
-            snap = {key[len("snapshot_"):]: data[key] for key in data.files
-                    if key.startswith("snapshot_")}
+            snap = {k[len("snapshot_"):]: data[k] for k in data.files if k.startswith("snapshot_")}
             snap["title"] = str(snap["title"])
             snap["cell_size"] = float(snap["cell_size"])
             layers.append(snap)

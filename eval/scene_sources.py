@@ -20,7 +20,7 @@ from pathlib import Path
 
 from eval.scenes import Scene
 
-__all__ = ["SceneProblem", "load_scenes", "MESH_SUFFIXES", "SCENE_SUFFIX"]
+__all__ = ["SceneProblem", "load_scenes", "procedural_count", "MESH_SUFFIXES", "SCENE_SUFFIX"]
 
 SCENE_SUFFIX = ".scene.json"
 MESH_SUFFIXES = (".glb", ".gltf")
@@ -51,6 +51,23 @@ def _load_each(paths, load, skip_bad) -> tuple[list[Scene], list[SceneProblem]]:
     return scenes, problems
 
 
+def procedural_count(spec: str, num_scenes: int) -> int:
+    """The number of houses of ``procedural`` (``num_scenes``) or ``procedural:N``.
+
+    Raises:
+      ValueError: N is not an integer of at least 1; the message names the SPEC.
+    """
+    n = num_scenes
+    if spec.startswith("procedural:"):
+        try:
+            n = int(spec.split(":", 1)[1])
+        except ValueError:
+            raise ValueError(f"--scenes {spec!r}: expected procedural:N with N an integer") from None
+    if n < 1:
+        raise ValueError(f"--scenes {spec!r}: the number of houses must be at least 1")
+    return n
+
+
 def load_scenes(spec: str = "procedural", *, asset_db: str | Path | None = None,
                 num_scenes: int = 10, seed: int = 0, skip_bad: bool = False,
                 cell_size: float = 0.05) -> tuple[list[Scene], list[SceneProblem]]:
@@ -67,15 +84,8 @@ def load_scenes(spec: str = "procedural", *, asset_db: str | Path | None = None,
     if spec == "procedural" or spec.startswith("procedural:"):
         from eval.scenes.procedural import generate_houses
 
-        n = num_scenes
-        if spec.startswith("procedural:"):
-            try:
-                n = int(spec.split(":", 1)[1])
-            except ValueError:
-                raise ValueError(f"--scenes {spec!r}: expected procedural:N with N an integer") from None
-        if n < 1:
-            raise ValueError(f"--scenes {spec!r}: the number of houses must be at least 1")
-        return generate_houses(n, seed=seed, cell_size=cell_size), []
+        return generate_houses(procedural_count(spec, num_scenes), seed=seed,
+                               cell_size=cell_size), []
 
     path = Path(spec)
     if not path.exists():

@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from eval.agent import BatchAgent, EpisodeJob, EpisodeOutcome
+from eval.agent import BatchAgent, EpisodeOutcome
 
 __all__ = ["episode_seed", "RunFiles", "Scheduler", "ResumeError"]
 
@@ -147,83 +147,95 @@ def _plain(value):
 
 
 class Scheduler:
-    """Runs ``jobs`` on ``agent``'s slots, writing to ``files``.
+    """Runs the jobs of ``feed`` on ``agent``'s slots, writing to ``files``.
 
     Args:
       agent: the batched agent.
-      jobs: the run's episodes, in a fixed order.
+      feed: the run's jobs, house by house (``eval.episode_feed.EpisodeFeed``): ``keys`` lists
+        every planned episode, ``next()`` hands out the next job (None when none is left),
+        ``take_errors()`` the error records it found, ``done`` the keys it skips.
       files: the run's folder.
       checkpoint_every: finished episodes between checkpoints.
-      sample: job indices whose path (and first value map) are kept for the report.
+      sample: keys of the episodes whose path (and first value map) are kept for the report.
       on_record: called with each new record (the progress bar).
     """
 
-    def __init__(self, agent: BatchAgent, jobs: Sequence[EpisodeJob], files: RunFiles, *,
-                 checkpoint_every: int = 10, sample: Sequence[int] = (),
+    def __init__(self, agent: BatchAgent, feed, files: RunFiles, *,
+                 checkpoint_every: int = 10, sample: Sequence[str] = (),
                  on_record: Callable[[dict], None] | None = None):
-        self.agent, self.jobs, self.files = agent, list(jobs), files
+        self.agent, self.feed, self.files = agent, feed, files
         self.checkpoint_every = checkpoint_every
         self.sample = set(sample)
         self.on_record = on_record or (lambda record: None)
-        self.finished = np.zeros(len(self.jobs), bool)
+        self._index = {key: k for k, key in enumerate(feed.keys)}
+        self.finished = np.zeros(len(feed.keys), bool)
         self.written = 0
 
     def restore(self) -> list[dict]:
-        """Pick up the folder's finished episodes (for ``--resume``); returns their records."""
+        """Pick up the folder's finished episodes (for ``--resume``); returns their records.
+        The feed then skips them, and the houses whose scene-level error is on disk."""
         state = self.files.load_state()
         records = self.files.read_records()
-        index = {job.key: k for k, job in enumerate(self.jobs)}
         kept = []
         for r in records:
-            k = index.get(f"{r['scene_id']}/{r['episode_id']}")
+            if r["episode_id"] == "-":  # a house that yielded no episode
+                self.feed.recorded.add(r["scene_id"])
+                kept.append(r)
+                continue
+            k = self._index.get(f"{r['scene_id']}/{r['episode_id']}")
             if k is None:
                 raise ResumeError(f"{self.files.records_path}: episode {r['scene_id']}/"
                                   f"{r['episode_id']} is not one of this run's")
             if not self.finished[k]:
                 self.finished[k] = True
                 kept.append(r)
-        if state is not None and len(state["finished"]) == len(self.jobs):
+        if state is not None and len(state["finished"]) == len(self.finished):
             # a checkpoint can only trail the records (they are written first)
             missing = state["finished"] & ~self.finished
             if missing.any():
                 raise ResumeError(f"{self.files.records_path} lacks {int(missing.sum())} "
                                   "episodes its checkpoint has finished")
+        self.feed.done |= {key for key, k in self._index.items() if self.finished[k]}
         self.written = len(kept)
         return kept
 
     def run(self) -> None:
         """Run every unfinished job. Ctrl-C checkpoints and re-raises, leaving a resumable
         folder."""
-        # the longest first (by geodesic distance), so the run's tail, where slots fall idle,
-        # holds short episodes; results do not depend on the order
-        queue = sorted((k for k in range(len(self.jobs)) if not self.finished[k]),
-                       key=lambda k: (self.jobs[k].episode.geodesic_distance, -k))
-        by_key = {job.key: k for k, job in enumerate(self.jobs)}
         interrupted = _CtrlC()
         try:
-            while queue or self.agent.busy:
+            while True:
                 interrupted.check()
                 for slot in self.agent.free_slots():
-                    if not queue:
+                    job = self.feed.next()
+                    if job is None:
                         break
-                    k = queue.pop()
-                    self.agent.start(slot, self.jobs[k], snapshot=k in self.sample)
-                for outcome in self.agent.step():
-                    k = by_key[outcome.job.key]
-                    if k in self.sample and outcome.record["error"] is None:
+                    self.agent.start(slot, job, snapshot=job.key in self.sample)
+                self._write_all(self.feed.take_errors())
+                if not self.agent.busy and self.feed.exhausted:
+                    break
+                outcomes = self.agent.step()
+                for outcome in outcomes:
+                    if outcome.job.key in self.sample and outcome.record["error"] is None:
                         self.files.save_sample(outcome)
-                    self.files.append(outcome.record)
-                    self.finished[k] = True
-                    self.written += 1
-                    self.on_record(outcome.record)
-                    if self.written % self.checkpoint_every == 0:
-                        self.files.save_state(self.finished, self.written)
+                self._write_all([o.record for o in outcomes])
         except KeyboardInterrupt:
             self.files.save_state(self.finished, self.written)
             raise
         finally:
             interrupted.restore()
         self.files.save_state(self.finished, self.written)
+
+    def _write_all(self, records: list[dict]) -> None:
+        for record in records:
+            self.files.append(record)
+            k = self._index.get(f"{record['scene_id']}/{record['episode_id']}")
+            if k is not None:
+                self.finished[k] = True
+            self.written += 1
+            self.on_record(record)
+            if self.written % self.checkpoint_every == 0:
+                self.files.save_state(self.finished, self.written)
 
 
 class _CtrlC:

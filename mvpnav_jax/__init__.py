@@ -4,7 +4,7 @@ Every kernel is written for one episode and composes under ``jit``, ``vmap``, ``
 ``lax.scan``; :func:`batched` runs one over a batch with the strategy that is fastest on the backend.
 Shapes use ``H, W`` for the map, ``N`` for entity slots and ``B`` for the batch.
 """
-from ._batching import STRATEGIES, batched, configure_host_devices, resolve_strategy
+from ._batching import STRATEGIES, batched, configure_host_devices, replicate, resolve_strategy
 from ._distance import distance_transform
 from ._eikonal import EikonalResult, eikonal_distance, eikonal_solve
 from ._grid import GridSpec
@@ -74,6 +74,7 @@ __all__ = [
     "midterm_goal",
     "plan_stage",
     "plan_step",
+    "replicate",
     "resolve_strategy",
     "semantic_attraction",
     "short_term_goal",

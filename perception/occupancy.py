@@ -37,7 +37,7 @@ import torch
 
 from .morphology import dilate
 
-__all__ = ["OBSTACLE_BAND", "FLOOR_TOL", "NUDGE", "MIN_HITS", "OccupancyMap", "empty", "update",
+__all__ = ["OBSTACLE_BAND", "FLOOR_TOL", "NUDGE", "MIN_HITS", "OccupancyMap", "crop", "empty", "update",
            "update_from_depth", "inflate", "occupied_cells", "planner_inputs"]
 
 # (MAX_CLIMB, agent height + margin), metres. The margin is for safety: it also blocks objects
@@ -86,6 +86,15 @@ def empty(B: int, grid_shape: tuple[int, int], origin: torch.Tensor, cell_size: 
     origin = torch.as_tensor(origin, dtype=torch.float32, device=device).reshape(B, 2)
     zeros = torch.zeros((B, H, W), dtype=torch.int64, device=origin.device)
     return OccupancyMap(zeros, zeros.clone(), zeros.float(), zeros.bool(), origin, float(cell_size))
+
+
+def crop(state: OccupancyMap, shape: tuple[int, int]) -> OccupancyMap:
+    """The map cut to its first ``shape`` (H, W) cells (views, not copies): an episode whose
+    house is smaller than the batch's storage sees a map of its own house's size."""
+    H, W = shape
+    return dataclasses.replace(state, obstacle=state.obstacle[:, :H, :W],
+                               floor=state.floor[:, :H, :W], clear=state.clear[:, :H, :W],
+                               explored=state.explored[:, :H, :W])
 
 
 def _cells(rel_x: torch.Tensor, rel_y: torch.Tensor, shape: tuple[int, int]

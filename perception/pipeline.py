@@ -142,9 +142,12 @@ def _tensors(state) -> list[torch.Tensor]:
 
 
 def write_rows(state: PerceptionState, rows: torch.Tensor, part: PerceptionState) -> None:
-    """Write the E-episode ``part`` into episodes ``rows`` i64[E] of ``state``, in place."""
+    """Write the E-episode ``part`` into episodes ``rows`` i64[E] of ``state``, in place; maps of
+    ``part`` smaller than ``state``'s go to their leading corner."""
     for whole, piece in zip(_tensors(state), _tensors(part), strict=True):
-        whole[rows] = piece.to(whole.dtype)
+        # a part cut to a smaller map (``occupancy.crop``) fills the leading corner of the rows
+        corner = tuple(slice(0, n) for n in piece.shape[1:])
+        whole[(rows, *corner)] = piece.to(whole.dtype)
 
 
 def reset_rows(state: PerceptionState, rows: torch.Tensor, origin) -> None:

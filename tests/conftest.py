@@ -11,6 +11,10 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 if "MVPNAV_JAX_CACHE" not in os.environ:
     os.environ["MVPNAV_JAX_CACHE"] = tempfile.mkdtemp(prefix="mvpnav-xla-")
     atexit.register(shutil.rmtree, os.environ["MVPNAV_JAX_CACHE"], ignore_errors=True)
+# and the converted houses (eval.scene_catalog) to another
+if "MVPNAV_SCENE_CACHE" not in os.environ:
+    os.environ["MVPNAV_SCENE_CACHE"] = tempfile.mkdtemp(prefix="mvpnav-scenes-")
+    atexit.register(shutil.rmtree, os.environ["MVPNAV_SCENE_CACHE"], ignore_errors=True)
 
 from pathlib import Path  # noqa: E402
 

@@ -11,7 +11,6 @@ from eval.agent.mapping import approach_point, box_distance, frontier_sectors, t
 from eval.episodes import sample_episodes
 from eval.scenes.procedural import generate_house
 from eval.scheduler import episode_seed
-from eval.sim import stack_scenes
 from perception import gssl as G
 from perception.backends import make_backends
 from perception.occupancy import inflate
@@ -63,7 +62,7 @@ def test_box_distance_and_approach_point():
 @pytest.fixture(scope="module")
 def house():
     scene = generate_house(0)
-    return scene, stack_scenes([scene])
+    return scene, None
 
 
 def _sofa_episode(scene):
@@ -73,10 +72,9 @@ def _sofa_episode(scene):
 
 def _agent(house, settings=AgentSettings(), batch_size=1, perception="oracle", reasoner=None):
     """A ``BatchAgent`` on ``house`` with ``perception`` backends and the co-occurrence prior."""
-    scene, arrays = house
     geometry, segmentation = make_backends({"geometry": perception, "segmentation": perception})
-    return BatchAgent([scene], arrays, settings, geometry, segmentation,
-                      reasoner or make_reasoner("cooccurrence"), batch_size)
+    return BatchAgent(settings, geometry, segmentation, reasoner or make_reasoner("cooccurrence"),
+                      batch_size)
 
 
 def _run(house, judge_accuracy, max_steps):
@@ -86,7 +84,7 @@ def _run(house, judge_accuracy, max_steps):
         "cooccurrence", judge=SimulatedJudge(accuracy=judge_accuracy)))
     ep = _sofa_episode(scene)
     key = f"{ep.scene_id}/{ep.episode_id}"
-    agent.start(0, EpisodeJob(key, ep, 0, episode_seed(0, key)))
+    agent.start(0, EpisodeJob(key, ep, scene, episode_seed(0, key)))
     seen, outcomes = [], []
     for _ in range(max_steps):
         s = agent.slots[0]
@@ -127,7 +125,7 @@ def test_rejected_target_is_suppressed_and_exploration_resumes(house):
 def test_an_unfinished_explore_stage_keeps_its_goal_while_it_is_worth_it(house):
     agent = _agent(house)
     ep = _sofa_episode(house[0])
-    agent.start(0, EpisodeJob("k", ep, 0, 1))
+    agent.start(0, EpisodeJob("k", ep, house[0], 1))
     s = agent.slots[0]
     agent.goal[0] = (2.0, 3.0)  # map frame: cell (60, 40)
     agent.unknown[0] = False
@@ -150,7 +148,7 @@ def test_an_unfinished_explore_stage_keeps_its_goal_while_it_is_worth_it(house):
 def test_the_judge_looks_at_the_latest_frames(house):
     # a wall-mounted goal leaves the view as the agent closes in: the judge sees the approach too
     agent = _agent(house, AgentSettings(judge_frames=4))
-    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), house[0], 1))
     s = agent.slots[0]
     assert agent._judge_frames(0) == (None, None) and agent._evidence(s, None) == 0.0
     h, w = agent.camera.height, agent.camera.width
@@ -174,7 +172,7 @@ def test_a_slots_perception_does_not_depend_on_the_slots_beside_it(house):
 
     def job(k):
         ep = episodes[k]
-        return EpisodeJob(f"{ep.scene_id}/{ep.episode_id}", ep, 0, 100 + k)
+        return EpisodeJob(f"{ep.scene_id}/{ep.episode_id}", ep, house[0], 100 + k)
 
     pair = _agent(house, batch_size=2, perception="simulated")
     alone = _agent(house, perception="simulated")
@@ -199,7 +197,7 @@ def test_a_slots_perception_does_not_depend_on_the_slots_beside_it(house):
 def test_entities_from_an_earlier_stage_are_the_explored_ones(house, memory):
     # the paper's eta: 1 for an entity new in this stage, 0.5 once detected in an earlier one
     agent = _agent(house, AgentSettings(exploration_memory=memory))
-    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), house[0], 1))
     for _ in range(AgentSettings().turns_per_scan):
         agent.step()
     agent._perceive([0])  # the opening scan: everything is new
@@ -224,7 +222,7 @@ def test_a_stage_cut_off_by_the_inflation_plans_on_the_uninflated_map(house, doo
     # and a collision marked in the door is dropped too. A wall without a door stays cut off
     # either way, and the inflated map is kept.
     agent = _agent(house)
-    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), house[0], 1))
     H, W = agent.shape
     c = agent.cell
     occupied = np.zeros((H, W), bool)
@@ -251,7 +249,7 @@ def test_a_blocked_local_plan_ends_the_stage(house, blocked_steps):
     # steps whose local solve cannot reach the projected target end the stage after
     # blocked_steps of them (the global field predates what blocked it); 0 never does
     agent = _agent(house, AgentSettings(blocked_steps=blocked_steps))
-    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), house[0], 1))
     plan = agent.planner.step
     agent.planner.step = lambda *a: plan(*a)._replace(local_reachable=np.zeros(1, bool))
     s = agent.slots[0]
@@ -266,7 +264,7 @@ def test_a_blocked_local_plan_ends_the_stage(house, blocked_steps):
 
 def test_a_collision_that_closes_g_mid_ends_the_stage(house):
     agent = _agent(house)
-    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    agent.start(0, EpisodeJob("k", _sofa_episode(house[0]), house[0], 1))
     s = agent.slots[0]
     while s.phase != NAVIGATE or s.needs_stage:
         agent.step()
@@ -283,14 +281,14 @@ def test_a_collision_that_closes_g_mid_ends_the_stage(house):
 def test_a_free_slot_is_not_rendered(house):
     # under lax.map the renderer skips the slots whose episode is over (their frame is blank);
     # a busy slot's frame is the renderer's
-    from eval.sim import render
+    from eval.sim import render, stack_scenes
     from mvpnav_jax import resolve_strategy
 
     agent = _agent(house, batch_size=2)
-    agent.start(1, EpisodeJob("k", _sofa_episode(house[0]), 0, 1))
+    agent.start(1, EpisodeJob("k", _sofa_episode(house[0]), house[0], 1))
     agent.step()
     if resolve_strategy() != "vmap":  # under vmap a cond would render anyway
         assert not agent.obs.depth[0].any() and not agent.obs.rgb[0].any()
-    frame = render(house[1], 0, np.asarray(agent.sim.pose[1]), agent.camera)
+    frame = render(stack_scenes([house[0]]), 0, np.asarray(agent.sim.pose[1]), agent.camera)
     np.testing.assert_array_equal(agent.obs.depth[1], np.asarray(frame.depth))
     np.testing.assert_array_equal(agent.obs.rgb[1], np.asarray(frame.rgb))

@@ -54,7 +54,7 @@ def test_windowed_steps_equal_whole_map_steps(house_maps, floor_check):
         cameras = [camera_at(p) for p in poses]
         floors = rng.random((B, 120, 160)) < 0.5
         camera = mj.CameraView(*(np.stack([c[k] for c in cameras]) for k in range(3)), floors)
-        planner = Planner(grid.shape, grid.cell_size, P, B, floor_check=floor_check)
+        planner = Planner(grid.cell_size, P, B, floor_check=floor_check)
         plan = planner.step(obstacle, field, goal, poses, camera if floor_check else None)
 
         whole = jax.jit(lambda o, f, g, p, cam: mj.plan_step(o, f, g, p, P, grid, cam,
@@ -94,12 +94,12 @@ def test_the_agents_footprint_is_free_in_its_plans():
     np.testing.assert_array_equal(cleared[0, :20], obstacle[0, :20])
     goal = np.array([[0.5, 1.5]], np.float32)
     for footprint, reaches in ((0.18, True), (0.0, False)):
-        planner = Planner((60, 80), c, P, 1, floor_check=False, footprint=footprint)
+        planner = Planner(c, P, 1, floor_check=False, footprint=footprint)
         entities = jax.tree_util.tree_map(lambda x: x[None], mj.Entities.empty(2))
         _, _, field = planner.stage(obstacle, np.zeros_like(obstacle), entities, pose,
                                     np.zeros(1, np.float32), np.ones(1, np.float32), goal,
                                     np.ones(1, bool))
-        assert bool(np.isfinite(field[0, 30, 41])) == reaches
-        plan = planner.step(obstacle, field, goal, pose, None)
+        assert bool(np.isfinite(field[0][30, 41])) == reaches
+        plan = planner.step(obstacle, np.stack(field), goal, pose, None)
         moved = np.hypot(*(np.asarray(plan.projected_target[0]) - pose[0, :2])) > 0.5
         assert moved == reaches

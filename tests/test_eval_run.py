@@ -59,8 +59,14 @@ def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_pa
     # the longest episodes (by geodesic distance) first: the run's tail holds short ones
     geodesic = {f"{r['scene_id']}/{r['episode_id']}": r["geodesic_distance"]
                 for r in _records(tmp_path)}
-    order = [geodesic[key] for _, key in starts]
-    assert order == sorted(order, reverse=True) and len(set(order)) > 1
+    # house by house (each loads once), each house's longest episodes first: the house's tail,
+    # where its slot may take the next house's episode, holds short ones
+    houses = [key.split("/")[0] for _, key in starts]
+    runs = [h for k, h in enumerate(houses) if k == 0 or houses[k - 1] != h]
+    assert runs == list(dict.fromkeys(houses)) and len(runs) == 2
+    for house in set(houses):
+        order = [geodesic[key] for _, key in starts if key.startswith(house + "/")]
+        assert order == sorted(order, reverse=True)
     assert summary["num_episodes"] == 3
     for name in ("summary.json", "report.md", "plots/per_category.png", "plots/trajectories.png"):
         assert (tmp_path / name).stat().st_size > 0, name
@@ -143,12 +149,17 @@ def test_a_malformed_scene_is_recorded_and_the_run_goes_on(tmp_path):
     (houses / "broken.json").write_text('{"rooms": [')
     out = tmp_path / "out"
     cfg = load_config(None, [f"run.scenes={houses}", f"run.asset_db={PROCTHOR / 'asset-database.json'}",
-                             "run.episodes=2", "protocol.max_steps=15", "run.batch_size=2",
+                             "run.episodes=4", "protocol.max_steps=15", "run.batch_size=2",
                              "agent.trajectory_samples=0", f"run.out={out}"])
     summary = run_eval(cfg, progress=False)
+    # houses load when their episodes are due: the broken one's share is its error record
     assert summary["num_episodes"] == 2 and summary["num_errors"] == 1
     (error,) = [r for r in _records(out) if r["error"]]
     assert "broken.json" in error["error"] and error["stop_reason"] == "error"
+    assert error["scene_id"] == "broken" and error["episode_id"] == "-"
+    # a resume knows the house is broken and records it once
+    run_eval(cfg, resume=True, progress=False)
+    assert len([r for r in _records(out) if r["error"]]) == 1
 
 
 @pytest.mark.parametrize("part, method", [("start", "_start"), ("perception", "_perceive_one"),

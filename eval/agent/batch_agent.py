@@ -32,6 +32,7 @@ import dataclasses
 import math
 import traceback
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +43,8 @@ from eval.episodes import Episode, goal_distance_field
 from eval.metrics import distance_to_goal_host, metrics_from_distance
 from eval.scenes import Scene
 from eval.scenes.vocabulary import CATEGORIES, category_id
-from eval.sim import CameraConfig, SceneArrays, SimState, render, reset, step
+from eval.sim import CameraConfig, ScenePool, SimState, render, reset, step
+from eval.sim.scene_pool import bucket
 from mvpnav_jax import (MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView, batched,
                         resolve_strategy)
 from perception import gssl as G
@@ -55,7 +57,7 @@ from perception.gssl_json import gssl_json
 from perception.stage import StageBuffer
 
 from .mapping import approach_point, entity_view, frontier_sectors, target_gap, wrap
-from .planning import Planner, disc_window
+from .planning import CROP_STEP, Planner, disc_window
 from .settings import AgentSettings
 
 __all__ = ["EpisodeJob", "EpisodeOutcome", "BatchAgent", "SCAN", "NAVIGATE", "JUDGE", "RECOVER"]
@@ -65,13 +67,17 @@ SCAN, NAVIGATE, JUDGE, RECOVER = "scan", "navigate", "judge", "recover"
 
 @dataclasses.dataclass(frozen=True)
 class EpisodeJob:
-    """One episode to run: ``key`` "scene/episode", its scene's index in the stacked arrays and
+    """One episode to run: ``key`` "scene/episode", its house (a ``Scene``, or a function that
+    loads it: the agent's ``ScenePool`` loads a house once, when an episode first needs it) and
     its own seed (every random stream of the episode derives from it)."""
 
     key: str
     episode: Episode
-    scene_index: int
+    scene: Scene | Callable[[], Scene]
     seed: int
+
+    def load_scene(self) -> Scene:
+        return self.scene if isinstance(self.scene, Scene) else self.scene()
 
 
 @dataclasses.dataclass
@@ -90,6 +96,8 @@ class _Slot:
     """One slot's episode bookkeeping (host side)."""
 
     job: EpisodeJob
+    house: int  # its scene's slot in the pool
+    scene: Scene
     main: tuple[int, ...]
     sub: tuple[int, ...]
     phase: str = SCAN
@@ -117,33 +125,38 @@ class _Slot:
 
 
 class BatchAgent:
-    """B slots of the MVP-Nav loop over scenes stacked in ``arrays``.
+    """B slots of the MVP-Nav loop; the houses of the episodes in flight live in ``pool``.
+
+    Every slot's map spans its own house's raster grid padded to whole stage crops (``extent``,
+    sides in steps of ``CROP_STEP``), stored in the leading corner of arrays as large as the
+    largest such map so far, so an episode's maps, plans and records do not depend on the houses
+    beside it.
 
     Args:
-      scenes: the scenes, in the order of ``arrays``.
-      arrays: ``eval.sim.stack_scenes(scenes)``.
       settings: the loop's settings.
       geometry, segmentation: perception backends (``perception.backends.make_backends``).
       reasoner: a ``perception.reasoning.Reasoner``.
       batch_size: B.
       camera: the camera (at the protocol's height).
+      pool: the resident scenes (default: B + 1 slots, a house per slot and the next one).
     """
 
-    def __init__(self, scenes: list[Scene], arrays: SceneArrays, settings: AgentSettings,
-                 geometry, segmentation, reasoner: Reasoner, batch_size: int,
-                 camera: CameraConfig | None = None):
-        self.scenes, self.arrays, self.settings = scenes, arrays, settings
+    def __init__(self, settings: AgentSettings, geometry, segmentation, reasoner: Reasoner,
+                 batch_size: int, camera: CameraConfig | None = None,
+                 pool: ScenePool | None = None, cell_size: float = 0.05):
+        self.settings = settings
         self.geometry, self.segmentation, self.reasoner = geometry, segmentation, reasoner
         self.B = B = batch_size
         self.camera = camera or settings.protocol.camera()
         self.sim_config = settings.protocol.sim_config()
-        self.cell = arrays.cell_size
-        self.shape = arrays.shape
-        H, W = self.shape
-        self.planner = Planner(self.shape, self.cell, settings.params, B,
+        self.pool = pool or ScenePool(B + 1, B, cell_size)
+        self.cell = self.pool.cell_size
+        self.shape = (0, 0)  # the maps' storage, grown with the pool
+        self.planner = Planner(self.cell, settings.params, B,
                                floor_check=settings.semantic_reprojection,
                                footprint=settings.protocol.agent_radius)
-        self.corner = np.array(arrays.origin, np.float32)  # [S, 2] each scene's map corner
+        self.corner = np.zeros((B, 2), np.float32)  # each slot's map corner (its grid's origin)
+        self.extent = np.ones((B, 2), np.int64)  # each slot's map shape (its grid's)
         self.slots: list[_Slot | None] = [None] * B
         # host arrays, as the maps: each step's inputs are uncommitted, so the simulator and the
         # renderer may run on several host devices
@@ -154,23 +167,18 @@ class BatchAgent:
         self.buffer = StageBuffer(settings.protocol.camera_height, batch_size=B,
                                   capacity=settings.stage_max_frames)
         self.kinds = torch.full((B, len(CATEGORIES)), G.NODE, dtype=torch.long)
-        self.obstacle = np.zeros((B, H, W), bool)  # inflated, with collisions: the planner's
-        self.occupied = np.zeros((B, H, W), bool)  # seen obstacle cells, not inflated
-        self.unknown = np.ones((B, H, W), bool)
-        self.collision = np.zeros((B, H, W), bool)
-        # host arrays: uncommitted inputs let the planner place them on any of the host devices
-        self.field = np.full((B, H, W), np.inf, np.float32)
+        self._grow((1, 1))
         self.goal = np.zeros((B, 2), np.float32)
         self.obs = None  # the latest frame of every slot (numpy)
         self._blocked_plan = np.zeros(B, bool)  # this step's plan could not reach or saw no floor
         self._failed: list[EpisodeOutcome] = []  # episodes ended by an error, not yet returned
-        self._goal_fields: dict[tuple[int, str], np.ndarray] = {}
-        arrays_, cam, cfg = arrays, self.camera, self.sim_config
+        self.traces: dict[str, int] = {}  # traces of the step per pool shape ("HxW")
+        cam, cfg = self.camera, self.sim_config
         mapped = resolve_strategy() != "vmap"
 
-        def advance(state: SimState, action):
-            state = step(arrays_, state, action, cfg)
-            frame = lambda: render(arrays_, state.scene, state.pose, cam,  # noqa: E731
+        def advance(arrays, state: SimState, action):
+            state = step(arrays, state, action, cfg)
+            frame = lambda: render(arrays, state.scene, state.pose, cam,  # noqa: E731
                                    early_stop=mapped)
             if mapped:  # an episode over (a free slot's too) needs no frame: blank, not rendered
                 blank = lambda: jax.tree_util.tree_map(  # noqa: E731
@@ -178,9 +186,56 @@ class BatchAgent:
                 return state, jax.lax.cond(state.done, blank, frame)
             return state, frame()  # under vmap a cond would render anyway
 
+        def counted(arrays, state, action):  # runs once per trace, i.e. per new pool shape
+            key = "x".join(map(str, arrays.shape))
+            self.traces[key] = self.traces.get(key, 0) + 1
+            return batched(advance, in_axes=(None, 0, 0))(arrays, state, action)
+
         # episode by episode on each host device (mvpnav_jax.batched): rendering, most of a
-        # step's time, then uses every core
-        self._advance = jax.jit(batched(advance))
+        # step's time, then uses every core; the pool is an argument, never a constant
+        self._advance = jax.jit(counted)
+
+    def _grow(self, shape: tuple[int, int]) -> None:
+        """Storage for maps of ``shape`` at least (padded at the high end; what is stored stays
+        where it is, each map in its slot's leading corner)."""
+        H, W = max(shape[0], self.shape[0]), max(shape[1], self.shape[1])
+        if (H, W) == self.shape:
+            return
+        B = self.B
+        pad = lambda a, fill: np.pad(a, ((0, 0), (0, H - a.shape[1]), (0, W - a.shape[2])),  # noqa: E731
+                                     constant_values=fill) if a is not None else None
+        old = getattr(self, "obstacle", None)
+        if old is None:
+            self.obstacle = np.zeros((B, H, W), bool)  # inflated, with collisions: the planner's
+            self.occupied = np.zeros((B, H, W), bool)  # seen obstacle cells, not inflated
+            self.unknown = np.ones((B, H, W), bool)
+            self.collision = np.zeros((B, H, W), bool)
+            # host arrays: uncommitted inputs let the planner place them on any host device
+            self.field = np.full((B, H, W), np.inf, np.float32)
+        else:
+            self.obstacle, self.occupied = pad(self.obstacle, False), pad(self.occupied, False)
+            self.unknown, self.collision = pad(self.unknown, True), pad(self.collision, False)
+            self.field = pad(self.field, np.inf)
+        occ = self.perception.occupancy
+
+        def grow(t: torch.Tensor) -> torch.Tensor:
+            out = t.new_zeros((B, H, W))
+            out[:, :t.shape[1], :t.shape[2]] = t
+            return out
+
+        self.perception.occupancy = dataclasses.replace(
+            occ, obstacle=grow(occ.obstacle), floor=grow(occ.floor), clear=grow(occ.clear),
+            explored=grow(occ.explored))
+        self.shape = (H, W)
+
+    def _view(self, b: int) -> tuple[slice, slice]:
+        """Slot ``b``'s map within the storage: ``self.obstacle[b][self._view(b)]``."""
+        return slice(0, int(self.extent[b, 0])), slice(0, int(self.extent[b, 1]))
+
+    def _maps(self, b: int, *names: str) -> list[np.ndarray]:
+        """Views of slot ``b``'s maps ``names`` (``obstacle``, ``unknown``, ...), its own shape."""
+        view = self._view(b)
+        return [getattr(self, name)[b][view] for name in names]
 
     # ------------------------------------------------------------------ slots
 
@@ -201,26 +256,42 @@ class BatchAgent:
         except Exception as error:  # noqa: BLE001 (the episode's record names it)
             s, self.slots[slot] = self.slots[slot], None
             self.sim.done[slot] = True
+            if s is not None:
+                self.pool.release(s.house)
             self._failed.append(EpisodeOutcome(job, self._error_record(job, s, "start", error),
                                                np.zeros((0, 2), np.float32)))
 
     def _start(self, slot: int, job: EpisodeJob, snapshot: bool) -> None:
-        spec = self.reasoner.parse_goal(job.episode.object_category)
-        s = _Slot(job=job, main=spec.main, sub=spec.sub, todo=self.settings.turns_per_scan,
-                  rng=np.random.default_rng(job.seed), want_snapshot=snapshot)
-        s.positions.append(np.asarray(job.episode.start_position, np.float32))
-        self.slots[slot] = s
         ep = job.episode
-        fresh = reset(jnp.int32(job.scene_index), jnp.asarray(ep.start_position, jnp.float32),
+        house = self.pool.acquire(ep.scene_id, job.load_scene)
+        scene = self.pool.scene(house)
+        try:
+            spec = self.reasoner.parse_goal(ep.object_category)
+        except Exception:
+            self.pool.release(house)
+            raise
+        s = _Slot(job=job, house=house, scene=scene, main=spec.main, sub=spec.sub,
+                  todo=self.settings.turns_per_scan, rng=np.random.default_rng(job.seed),
+                  want_snapshot=snapshot)
+        s.positions.append(np.asarray(ep.start_position, np.float32))
+        self.slots[slot] = s
+        # the map: the house's grid padded to whole crops, so stage solves compile for a few
+        # shapes whatever the houses' sizes
+        extent = tuple(bucket(n, CROP_STEP) for n in scene.grid.shape)
+        self._grow(extent)
+        self.corner[slot] = scene.grid.origin
+        self.extent[slot] = extent
+        fresh = reset(jnp.int32(house), jnp.asarray(ep.start_position, jnp.float32),
                       jnp.float32(ep.start_yaw))
         for field in dataclasses.fields(self.sim):
             getattr(self.sim, field.name)[slot] = np.asarray(getattr(fresh, field.name))
         rows = torch.tensor([slot])
-        reset_rows(self.perception, rows, torch.as_tensor(self.corner[job.scene_index][None]))
+        reset_rows(self.perception, rows, torch.as_tensor(self.corner[slot][None]))
         self.buffer.reset(torch.arange(self.B) == slot)
         self.kinds[slot] = G.goal_kinds([spec.main], [spec.sub])[0]
         self.obstacle[slot], self.unknown[slot], self.collision[slot] = False, True, False
         self.occupied[slot] = False
+        self.field[slot] = np.inf
         self.goal[slot] = 0.0
 
     # ------------------------------------------------------------------ the loop
@@ -245,7 +316,8 @@ class BatchAgent:
         plan = None
         self._blocked_plan = np.zeros(self.B, bool)
         if any(s is not None and s.phase == NAVIGATE for s in self.slots):
-            plan = self.planner.step(self.obstacle, self.field, self.goal, local, self._camera())
+            plan = self.planner.step(self.obstacle, self.field, self.goal, local, self._camera(),
+                                     self.extent)
             plan_action = np.asarray(plan.action)
             self._blocked_plan = ~(np.asarray(plan.local_reachable) & np.asarray(plan.floor_ok))
         actions = np.full(self.B, STOP, np.int32)
@@ -255,7 +327,7 @@ class BatchAgent:
                     actions[b] = self._action(b, s, local[b], plan_action[b] if plan else STOP)
                 except Exception as error:  # noqa: BLE001
                     self._failed.append(self._fail(b, "action", error))
-        sim, obs = self._advance(self.sim, actions)
+        sim, obs = self._advance(self.pool.arrays, self.sim, actions)
         self.sim = jax.tree_util.tree_map(np.array, sim)
         self.obs = jax.tree_util.tree_map(np.array, obs)  # writable copies, for torch
         return self._after_step(actions)
@@ -322,7 +394,7 @@ class BatchAgent:
         t = np.linspace(0.0, step_, max(2, int(np.ceil(step_ / (0.5 * self.cell))) + 1))
         xy = pose[:2] + t[:, None] * np.array([math.cos(pose[2]), math.sin(pose[2])])
         i, j = (xy[:, 1] / self.cell).astype(int), (xy[:, 0] / self.cell).astype(int)
-        H, W = self.shape
+        H, W = self.extent[b]
         inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
         return bool(inside.all() and not self.obstacle[b, i, j].any())
 
@@ -417,7 +489,7 @@ class BatchAgent:
 
     def _blocked(self, b: int, point: np.ndarray) -> bool:
         """Whether the map-frame ``point`` lies on an obstacle cell of slot ``b``'s planner map."""
-        H, W = self.shape
+        H, W = self.extent[b]
         i, j = int(point[1] / self.cell), int(point[0] / self.cell)
         return bool(0 <= i < H and 0 <= j < W and self.obstacle[b, i, j])
 
@@ -426,7 +498,7 @@ class BatchAgent:
         step_ = self.settings.protocol.forward_step
         ahead = pose[:2] + step_ * np.array([math.cos(pose[2]), math.sin(pose[2])])
         r = self.settings.collision_radius + self.settings.protocol.agent_radius
-        disc = disc_window(self.shape, ahead, r, self.cell)
+        disc = disc_window(tuple(self.extent[b]), ahead, r, self.cell)
         if disc is None:
             return
         window, x, y = disc
@@ -447,11 +519,14 @@ class BatchAgent:
             rows = [b for b in rows if self.slots[b] is not None]  # less those it failed
             if not rows:
                 return
-        seen = select_rows(self.perception.occupancy, torch.tensor(rows))
-        obstacle, unknown, _ = occupancy.planner_inputs(seen, cfg.protocol.agent_radius)
-        obstacle = obstacle.numpy() | self.collision[rows]
-        self.occupied[rows] = occupancy.occupied_cells(seen).numpy()
-        self.obstacle[rows], self.unknown[rows] = obstacle, unknown.numpy()
+        for b in rows:  # each on its own map: the inflation stops at its edge
+            seen = occupancy.crop(select_rows(self.perception.occupancy, torch.tensor([b])),
+                                  tuple(self.extent[b]))
+            obstacle, unknown, _ = occupancy.planner_inputs(seen, cfg.protocol.agent_radius)
+            view = self._view(b)
+            self.occupied[b][view] = occupancy.occupied_cells(seen)[0].numpy()
+            self.obstacle[b][view] = obstacle[0].numpy() | self.collision[b][view]
+            self.unknown[b][view] = unknown[0].numpy()
         poses = self._local(self._world_poses())[rows]
         decided = self._decide(rows, poses)
         scores = torch.full(self.perception.gssl.score.shape, math.nan)
@@ -474,14 +549,14 @@ class BatchAgent:
             zip(*(aims[b] for b in rows)), (np.float32, np.float32, np.float32, bool)))
         entities = G.to_entities(select_rows(self.perception.gssl, torch.tensor(rows)),
                                  cfg.planner_entities)
-        goals, has_goal, fields = self.planner.stage(self.obstacle[rows], self.unknown[rows],
-                                                     entities, poses, headings, explore, goal,
-                                                     use_goal)
+        goals, has_goal, fields = self.planner.stage(
+            [self._maps(b, "obstacle")[0] for b in rows], [self._maps(b, "unknown")[0] for b in rows],
+            entities, poses, headings, explore, goal, use_goal)
         self._uninflated_where_cut_off(rows, entities, poses, headings, explore, goal, use_goal,
                                        goals, has_goal, fields)
-        self.field[rows] = fields
         for k, b in enumerate(rows):
             s = self.slots[b]
+            self.field[b][self._view(b)] = fields[k]
             self.goal[b] = goals[k]
             s.goal_far = float(np.hypot(*(goals[k] - poses[k, :2]))) > float(
                 cfg.params.replan_radius)
@@ -529,7 +604,7 @@ class BatchAgent:
         if s.mode == "find":
             center = view.center[d.target]
             heading, explore = math.atan2(center[1] - pose[1], center[0] - pose[0]), 0.0
-            point = approach_point(self.obstacle[b], self.occupied[b], pose, center,
+            point = approach_point(*self._maps(b, "obstacle", "occupied"), pose, center,
                                    view.size[d.target], float(self.perception.gssl.yaw[b, s.target]),
                                    0.7 * cfg.judge_radius, self.cell)
             if point is not None:
@@ -550,26 +625,30 @@ class BatchAgent:
         the collisions too: the inflation of a few noisy points can close a doorway the agent came
         through, and collisions in several directions can ring it in, cutting it off from g_mid;
         the steps would then push into the walls. Such a slot steps on the map that reaches it
-        until its next stage. ``goals``, ``has_goal`` and ``fields`` [E, ...] are updated in
-        place."""
-        for relax in (lambda b: self.occupied[b] | self.collision[b], lambda b: self.occupied[b]):
+        until its next stage. ``goals``, ``has_goal`` [E, ...] and the E ``fields`` are updated
+        in place."""
+        def occupied_and_collided(b):
+            occupied, collision = self._maps(b, "occupied", "collision")
+            return occupied | collision
+
+        for relax in (occupied_and_collided, lambda b: self._maps(b, "occupied")[0].copy()):
             cut = [k for k in range(len(rows)) if not self._reaches(fields[k], poses[k])]
             if not cut:
                 return
-            relaxed = np.stack([relax(rows[k]) for k in cut])
+            relaxed = [relax(rows[k]) for k in cut]
             ents = jax.tree_util.tree_map(lambda x: np.asarray(x)[cut], entities)
-            g, h, f = self.planner.stage(relaxed, self.unknown[[rows[k] for k in cut]], ents,
-                                         poses[cut], headings[cut], explore[cut], goal[cut],
+            g, h, f = self.planner.stage(relaxed, [self._maps(rows[k], "unknown")[0] for k in cut],
+                                         ents, poses[cut], headings[cut], explore[cut], goal[cut],
                                          use_goal[cut])
             for n, k in enumerate(cut):
                 if self._reaches(f[n], poses[k]):
                     goals[k], has_goal[k], fields[k] = g[n], h[n], f[n]
-                    self.obstacle[rows[k]] = relaxed[n]
+                    self.obstacle[rows[k]][self._view(rows[k])] = relaxed[n]
 
     def _reaches(self, field: np.ndarray, pose: np.ndarray) -> bool:
         """Whether ``field`` [H, W] is finite at the agent's cell or one beside it (the descent
         starts from any of them)."""
-        H, W = self.shape
+        H, W = field.shape
         i, j = int(pose[1] / self.cell), int(pose[0] / self.cell)
         near = field[max(i - 1, 0):min(i + 2, H), max(j - 1, 0):min(j + 2, W)]
         return bool(np.isfinite(near).any())
@@ -582,12 +661,13 @@ class BatchAgent:
         cfg = self.settings
         if not s.unfinished or s.kept >= cfg.keep_goal_stages:
             return False
-        H, W = self.shape
+        H, W = self.extent[b]
+        obstacle, unknown = self._maps(b, "obstacle", "unknown")
         i, j = (self.goal[b, ::-1] / self.cell).astype(int)
-        if not (0 <= i < H and 0 <= j < W) or self.obstacle[b, i, j]:
+        if not (0 <= i < H and 0 <= j < W) or obstacle[i, j]:
             return False
         r = int(math.ceil(cfg.keep_goal_unknown / self.cell))
-        return bool(self.unknown[b, max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1].any())
+        return bool(unknown[max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1].any())
 
     def _perceive(self, rows: list[int]) -> None:
         """The stage's frames of ``rows`` through the backends into the map and the GSSL, one
@@ -616,6 +696,7 @@ class BatchAgent:
         detections = self.segmentation.detect(frames, [[CATEGORIES[c] for c in s.main + s.sub]],
                                               stage)
         sub = select_rows(self.perception, index)
+        sub.occupancy = occupancy.crop(sub.occupancy, tuple(self.extent[b]))
         detected_before = sub.gssl.valid.clone()
         sub, _ = stage_update(sub, frames, pred, detections, self.kinds[index],
                               min_baseline=cfg.min_baseline, iou_threshold=cfg.iou_threshold,
@@ -639,7 +720,7 @@ class BatchAgent:
         return StageQuery(
             episode_key=s.job.key, stage=s.stage, goal=self._goal_spec(s), pose=pose,
             entities=view,
-            frontier=frontier_sectors(self.obstacle[b], self.unknown[b], pose,
+            frontier=frontier_sectors(*self._maps(b, "obstacle", "unknown"), pose,
                                       np.asarray(DIRECTION_OFFSETS), self.cell),
             gssl_json=gssl_json(self.perception.gssl, b, world_pose))
 
@@ -649,8 +730,8 @@ class BatchAgent:
     def _snapshot(self, b, k, entities, pose, heading, explore, goal, use_goal) -> dict:
         """The value layers of slot ``b``'s first decision, for the report's figure."""
         one = jax.tree_util.tree_map(lambda x: x[k], entities)
-        plan = self.planner.layers(self.obstacle[b], self.unknown[b], one, pose, heading, explore,
-                                   goal, use_goal)
+        plan = self.planner.layers(*self._maps(b, "obstacle", "unknown"), one, pose, heading,
+                                   explore, goal, use_goal)
         layers = {name: np.asarray(v) for name, v in plan.layers._asdict().items()}
         return {**layers, "pose": pose.copy(), "goal": np.asarray(plan.goal),
                 "origin": np.zeros(2, np.float32), "cell_size": self.cell,
@@ -664,6 +745,7 @@ class BatchAgent:
         s = self.slots[b]
         self.slots[b] = None
         self.sim.done[b] = True
+        self.pool.release(s.house)
         trajectory = np.stack(s.positions) if s.positions else np.zeros((0, 2), np.float32)
         return EpisodeOutcome(s.job, self._error_record(s.job, s, where, error, b), trajectory)
 
@@ -690,13 +772,13 @@ class BatchAgent:
         """The episode's record; the slot is freed."""
         proto = self.settings.protocol
         ep = s.job.episode
-        scene = self.scenes[s.job.scene_index]
-        key = (s.job.scene_index, ep.object_category)
-        if key not in self._goal_fields:
-            self._goal_fields[key] = goal_distance_field(scene, ep.object_category,
-                                                         proto.view_point_radius)
+        scene = s.scene
+        fields = self.pool.cache(s.house).setdefault("goal_fields", {})
+        key = (ep.object_category, proto.view_point_radius)
+        if key not in fields:
+            fields[key] = goal_distance_field(scene, ep.object_category, proto.view_point_radius)
         sim = jax.tree_util.tree_map(lambda a: np.asarray(a[b]), self.sim)
-        d = distance_to_goal_host(self._goal_fields[key], sim.position, scene.grid)
+        d = distance_to_goal_host(fields[key], sim.position, scene.grid)
         m = metrics_from_distance(np.float32(d), sim.called_stop, ep.geodesic_distance,
                                   sim.path_length, proto.success_distance)
         record = {
@@ -711,12 +793,13 @@ class BatchAgent:
             "fallbacks": s.fallbacks,
         }
         self.slots[b] = None
+        self.pool.release(s.house)
         return EpisodeOutcome(s.job, record, np.stack(s.positions), s.snapshot)
 
     # ------------------------------------------------------------------ frames
 
     def _corner(self, b: int) -> np.ndarray:
-        return self.corner[self.slots[b].job.scene_index]
+        return self.corner[b]
 
     def _world_poses(self) -> np.ndarray:
         """f32[B, 3]: every slot's (x, y, yaw), as ``SimState.pose`` but on the host arrays (no
@@ -728,7 +811,7 @@ class BatchAgent:
         out = poses.copy()
         for b, s in enumerate(self.slots):
             if s is not None:
-                out[b, :2] -= self.corner[s.job.scene_index]
+                out[b, :2] -= self.corner[b]
         return out
 
     def _camera(self) -> CameraView | None:
@@ -746,7 +829,7 @@ class BatchAgent:
         corner = np.zeros((B, 3), np.float32)
         for b, s in enumerate(self.slots):
             if s is not None:
-                corner[b, :2] = self._corner(b)
+                corner[b, :2] = self.corner[b]
         # p_cam = R (p_local + corner) - R c = R p_local + R (corner - c)
         t = np.einsum("bij,bj->bi", R, corner - pose[:, :3, 3])
         return CameraView(self.obs.K, R, t.astype(np.float32), self.obs.category == category_id("floor"))
@@ -755,5 +838,5 @@ class BatchAgent:
         g = self.perception.gssl
         center = g.center[b, s.target].numpy().astype(np.float64)
         center[:2] -= self._corner(b)
-        return target_gap(self.occupied[b], pose, center, g.size[b, s.target].numpy(),
+        return target_gap(self._maps(b, "occupied")[0], pose, center, g.size[b, s.target].numpy(),
                           float(g.yaw[b, s.target]), self.cell)

@@ -108,25 +108,30 @@ def clear_footprint(obstacle: np.ndarray, pose: np.ndarray, radius: float, cell_
 
 
 def step_windows(obstacle: np.ndarray, field: np.ndarray, pose: np.ndarray, cell_size: float,
-                 half: int = _STEP_HALF) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 half: int = _STEP_HALF, extent: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ``[B, 2 half + 1, 2 half + 1]`` windows of the maps around each agent's cell.
 
     Args:
       obstacle: bool[B, H, W]; cells off the map read True.
       field: f32[B, H, W]; cells off the map read +inf.
       pose: f32[B, 3] (map frame).
+      extent: i64[B, 2], each map's own (H, W) within the storage (a smaller house's map fills
+        the leading corner); cells beyond it are off the map. Default: the whole storage.
 
     Returns:
       (obstacle windows, field windows, offset f32[B, 2]): a window's frame is the map's
       shifted by ``offset`` (x, y) metres, so ``pose[:, :2] - offset`` is the pose in it.
     """
-    B, H, W = obstacle.shape
+    B = obstacle.shape[0]
+    extent = np.broadcast_to(obstacle.shape[1:], (B, 2)) if extent is None else extent
     n = 2 * half + 1
     out_obstacle = np.ones((B, n, n), bool)
     out_field = np.full((B, n, n), np.inf, np.float32)
-    ci = np.clip(np.floor(pose[:, 1] / cell_size).astype(int), 0, H - 1)
-    cj = np.clip(np.floor(pose[:, 0] / cell_size).astype(int), 0, W - 1)
+    ci = np.clip(np.floor(pose[:, 1] / cell_size).astype(int), 0, extent[:, 0] - 1)
+    cj = np.clip(np.floor(pose[:, 0] / cell_size).astype(int), 0, extent[:, 1] - 1)
     for b in range(B):
+        H, W = extent[b]
         i0, j0 = ci[b] - half, cj[b] - half
         a0, a1 = max(i0, 0), min(i0 + n, H)
         b0, b1 = max(j0, 0), min(j0 + n, W)
@@ -137,10 +142,10 @@ def step_windows(obstacle: np.ndarray, field: np.ndarray, pose: np.ndarray, cell
 
 
 class Planner:
-    """Batched planning for ``batch_size`` slots on ``shape`` maps of ``cell_size`` cells.
+    """Batched planning for ``batch_size`` slots on maps of ``cell_size`` cells, each episode's of
+    its own shape.
 
     Args:
-      shape: the maps' (H, W).
       cell_size: metres.
       params: the planner's hyperparameters (shared by the batch).
       batch_size: B.
@@ -150,14 +155,12 @@ class Planner:
         (``clear_footprint``); 0: none.
     """
 
-    def __init__(self, shape: tuple[int, int], cell_size: float, params: PlannerParams,
-                 batch_size: int, floor_check: bool = True, strategy: str = "auto",
-                 footprint: float = 0.0):
-        self.grid = GridSpec(tuple(shape), cell_size, (0.0, 0.0))
+    def __init__(self, cell_size: float, params: PlannerParams, batch_size: int,
+                 floor_check: bool = True, strategy: str = "auto", footprint: float = 0.0):
+        self.cell_size = cell_size
         self.footprint = footprint
         self.batch_size = batch_size
         self.floor_check = floor_check
-        grid = self.grid
 
         window = GridSpec((2 * _STEP_HALF + 1,) * 2, cell_size, (0.0, 0.0))
         # the local solve needs only the window_radius around the agent
@@ -174,13 +177,12 @@ class Planner:
         self._vectorised = resolve_strategy(strategy) == "vmap"
         self._stages: dict[tuple[int, int], object] = {}  # a jitted solver per crop shape
         self._step = jax.jit(batched(step_one if floor_check else step_blind, strategy))
-        self._layers = jax.jit(lambda *a: plan_stage(*a[:5], params, grid, *a[5:],
-                                                     return_layers=True))
+        self._layers = {}  # a jitted whole-map plan with its layers per map shape
 
     def _stage_fn(self, shape: tuple[int, int]):
         """The batched stage solver on crops of ``shape``."""
         if shape not in self._stages:
-            grid, params = GridSpec(shape, self.grid.cell_size, (0.0, 0.0)), self._params
+            grid, params = GridSpec(shape, self.cell_size, (0.0, 0.0)), self._params
 
             def stage_one(obstacle, unknown, entities, pose, heading, explore, goal, use_goal):
                 return plan_stage(obstacle, unknown, entities, pose, heading, params, grid,
@@ -190,32 +192,35 @@ class Planner:
         return self._stages[shape]
 
     def stage(self, obstacle, unknown, entities: Entities, pose, heading, explore, goal,
-              use_goal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Stage plans of E episodes: obstacle, unknown bool[E, H, W]; entities [E, N]; pose
-        f32[E, 3] (map frame); heading, explore f32[E]; goal f32[E, 2] and use_goal bool[E], the
-        find-mode approach points.
+              use_goal) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """Stage plans of E episodes: obstacle, unknown E bool maps [h_e, w_e] (each episode's
+        own shape); entities [E, N]; pose f32[E, 3] (map frame); heading, explore f32[E]; goal
+        f32[E, 2] and use_goal bool[E], the find-mode approach points.
 
         Returns:
-          (g_mid f32[E, 2] map frame, has_goal bool[E], field f32[E, H, W], +inf off the crop).
+          (g_mid f32[E, 2] map frame, has_goal bool[E], E fields f32[h_e, w_e], +inf off the
+          crop).
         """
-        obstacle, unknown = np.asarray(obstacle, bool), np.asarray(unknown, bool)
+        unknown = [np.asarray(u, bool) for u in unknown]
         pose, goal = np.asarray(pose, np.float32), np.asarray(goal, np.float32)
         heading, explore = np.asarray(heading, np.float32), np.asarray(explore, np.float32)
         use_goal = np.asarray(use_goal, bool)
         entities = jax.tree_util.tree_map(np.asarray, entities)
         n = len(pose)
-        c = self.grid.cell_size
+        c = self.cell_size
+        obstacle = [np.asarray(o, bool) for o in obstacle]
         if self.footprint > 0:
-            obstacle = clear_footprint(obstacle, pose, self.footprint, c)
+            obstacle = [clear_footprint(o[None], pose[k:k + 1], self.footprint, c)[0]
+                        for k, o in enumerate(obstacle)]
         boxes = [crop_box(~unknown[k], np.stack([pose[k, :2], goal[k]])[[True, use_goal[k]]], c)
                  for k in range(n)]
         out_goal = np.zeros((n, 2), np.float32)
         out_has = np.zeros(n, bool)
-        out_field = np.full(obstacle.shape, np.inf, np.float32)
+        out_field = [np.full(o.shape, np.inf, np.float32) for o in obstacle]
         for shape in sorted({(h, w) for _, _, h, w in boxes}):
             group = [k for k in range(n) if boxes[k][2:] == shape]
             h, w = shape
-            crop = lambda a, k: a[k, boxes[k][0]:boxes[k][0] + h, boxes[k][1]:boxes[k][1] + w]  # noqa: E731
+            crop = lambda a, k: a[k][boxes[k][0]:boxes[k][0] + h, boxes[k][1]:boxes[k][1] + w]  # noqa: E731
             shift = np.array([[boxes[k][1] * c, boxes[k][0] * c] for k in group], np.float32)
             ents = jax.tree_util.tree_map(lambda x: x[group], entities)
             ents = dataclasses.replace(ents, center=ents.center - shift[:, None])
@@ -236,30 +241,38 @@ class Planner:
             for g, k in enumerate(group):
                 i0, j0 = boxes[k][:2]
                 out_goal[k], out_has[k] = goals[g] + shift[g], has[g]
-                out_field[k, i0:i0 + h, j0:j0 + w] = fields[g]
+                out_field[k][i0:i0 + h, j0:j0 + w] = fields[g]
         return out_goal, out_has, out_field
 
     def layers(self, obstacle, unknown, entities: Entities, pose, heading, explore, goal,
                use_goal) -> StagePlan:
-        """One episode's stage plan with its value layers (for the report's figure)."""
-        return self._layers(obstacle, unknown, entities, jnp.asarray(pose, jnp.float32),
-                            jnp.float32(heading), jnp.float32(explore),
-                            jnp.asarray(goal, jnp.float32), jnp.bool_(use_goal))
+        """One episode's stage plan on its whole map [H, W] with its value layers (for the
+        report's figure)."""
+        shape = tuple(np.shape(obstacle))
+        if shape not in self._layers:
+            grid, params = GridSpec(shape, self.cell_size, (0.0, 0.0)), self._params
+            self._layers[shape] = jax.jit(lambda *a: plan_stage(*a[:5], params, grid, *a[5:],
+                                                                return_layers=True))
+        return self._layers[shape](obstacle, unknown, entities, jnp.asarray(pose, jnp.float32),
+                                   jnp.float32(heading), jnp.float32(explore),
+                                   jnp.asarray(goal, jnp.float32), jnp.bool_(use_goal))
 
-    def step(self, obstacle, field, goal, pose, camera: CameraView | None) -> StepPlan:
+    def step(self, obstacle, field, goal, pose, camera: CameraView | None,
+             extent: np.ndarray | None = None) -> StepPlan:
         """One step of all B slots: obstacle bool[B, H, W], field f32[B, H, W], goal f32[B, 2],
-        pose f32[B, 3] (map frame), camera a ``CameraView`` of [B, ...] arrays (map frame).
+        pose f32[B, 3] (map frame), camera a ``CameraView`` of [B, ...] arrays (map frame),
+        extent i64[B, 2] each map's own shape within the storage (``step_windows``).
 
         Each slot's step runs on the windows of its maps around the agent (``step_windows``),
         all that ``plan_step`` reads; the plan's points are in the map frame.
         """
         pose = np.asarray(pose, np.float32)
         obstacle, field, offset = step_windows(np.asarray(obstacle), np.asarray(field), pose,
-                                               self.grid.cell_size)
+                                               self.cell_size, extent=extent)
         local_pose = pose.copy()
         local_pose[:, :2] -= offset
         if self.footprint > 0:
-            obstacle = clear_footprint(obstacle, local_pose, self.footprint, self.grid.cell_size)
+            obstacle = clear_footprint(obstacle, local_pose, self.footprint, self.cell_size)
         args = (obstacle, field, np.asarray(goal, np.float32) - offset, local_pose)
         if self.floor_check:
             # p_cam = R (p_window + offset) + t

@@ -76,44 +76,55 @@ def _pad(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.pad(a, [(0, t - s) for s, t in zip(a.shape, shape)])
 
 
-def stack_scenes(scenes: list[Scene], shape: tuple[int, int] | None = None) -> SceneArrays:
+def stack_scenes(scenes: list[Scene | None], shape: tuple[int, int] | None = None, *,
+                 bands: int | None = None, instances: int | None = None,
+                 cell_size: float | None = None) -> SceneArrays:
     """Stack scenes into one ``SceneArrays``.
 
     Args:
-      scenes: one or more scenes with the same cell size.
+      scenes: scenes with the same cell size; None stands for an empty slot (void: no floor,
+        nothing navigable, origin 0).
       shape: the common ``(H, W)``; by default the largest of the scenes' grids.
+      bands, instances: ``L`` and ``M`` at least (default: the scenes' largest).
+      cell_size: the shared cell size (default: the first scene's).
 
     Raises:
-      ValueError: no scenes, differing cell sizes, or a scene larger than ``shape`` (named).
+      ValueError: no scene, differing cell sizes, or a scene larger than ``shape`` (named).
     """
-    if not scenes:
-        raise ValueError("stack_scenes needs at least one scene")
-    cell = scenes[0].grid.cell_size
-    for s in scenes:
+    real = [s for s in scenes if s is not None]
+    if not scenes or (not real and (shape is None or cell_size is None)):
+        raise ValueError("stack_scenes needs at least one scene (or a shape and a cell size)")
+    cell = real[0].grid.cell_size if cell_size is None else cell_size
+    for s in real:
         if abs(s.grid.cell_size - cell) > 1e-9:
             raise ValueError(f"scene {s.name!r} has cell size {s.grid.cell_size}, not {cell}")
-    H = max(s.grid.shape[0] for s in scenes) if shape is None else shape[0]
-    W = max(s.grid.shape[1] for s in scenes) if shape is None else shape[1]
-    for s in scenes:
+    H = max(s.grid.shape[0] for s in real) if shape is None else shape[0]
+    W = max(s.grid.shape[1] for s in real) if shape is None else shape[1]
+    for s in real:
         if s.grid.shape[0] > H or s.grid.shape[1] > W:
             raise ValueError(f"scene {s.name!r} of shape {s.grid.shape} exceeds {(H, W)}")
-    L = max(s.band_instance.shape[0] for s in scenes)
-    M = max(len(s.objects) for s in scenes) + 1
+    L = max([s.band_instance.shape[0] for s in real] + [bands or 1])
+    M = max([len(s.objects) + 1 for s in real] + [instances or 1])
 
     def stack(get, dtype, tail=(H, W)):
-        return jnp.asarray(np.stack([_pad(np.asarray(get(s), dtype), tail) for s in scenes]))
+        return jnp.asarray(np.stack([np.zeros(tail, dtype) if s is None
+                                     else _pad(np.asarray(get(s), dtype), tail) for s in scenes]))
+
+    def per_scene(get):
+        return jnp.asarray([0.0 if s is None else get(s) for s in scenes], jnp.float32)
 
     return SceneArrays(
         floor=stack(lambda s: s.floor, bool),
         wall=stack(lambda s: s.wall, bool),
         door_top=stack(lambda s: np.where(s.door, s.door_top, 0.0), np.float32),
-        wall_height=jnp.asarray([s.wall_height for s in scenes], jnp.float32),
+        wall_height=per_scene(lambda s: s.wall_height),
         band_instance=stack(lambda s: s.band_instance, np.int32, (L, H, W)),
         band_lo=stack(lambda s: s.band_lo, np.float32, (L, H, W)),
         band_hi=stack(lambda s: s.band_hi, np.float32, (L, H, W)),
-        solid_top=jnp.asarray([float(np.max(s.band_hi, initial=0.0)) for s in scenes], jnp.float32),
+        solid_top=per_scene(lambda s: float(np.max(s.band_hi, initial=0.0))),
         instance_category=stack(lambda s: s.object_categories(), np.int32, (M,)),
         navigable=stack(lambda s: s.navigable, bool),
-        origin=jnp.asarray([s.grid.origin for s in scenes], jnp.float32),
+        origin=jnp.asarray([(0.0, 0.0) if s is None else s.grid.origin for s in scenes],
+                           jnp.float32).reshape(len(scenes), 2),
         cell_size=float(cell),
     )
