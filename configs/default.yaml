@@ -107,3 +107,4 @@ run:
   batch_size: 8              # episodes simulated at once
   out: runs/default
   checkpoint_every: 10       # finished episodes between checkpoints
+  prefetch: true             # convert and sample the next house on a background thread

@@ -55,7 +55,7 @@ def _one_run(scenes: str, asset_db: str | None, episodes: int, batch_size: int, 
                str(episodes), "--batch-size", str(batch_size), "--seed", str(seed), "--out",
                str(out), *(["--asset-db", asset_db] if asset_db else []), *overrides]
     records = out / "episodes.jsonl"
-    start = time.perf_counter()
+    start, launched = time.perf_counter(), time.time()
     proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             cwd=Path(__file__).resolve().parents[1])
     samples: list[tuple[float, int, float]] = []  # (seconds, records, MB)
@@ -87,8 +87,10 @@ def _one_run(scenes: str, asset_db: str | None, episodes: int, batch_size: int, 
     for q in (0.25, 0.5, 0.75, 1.0):
         at = [m for _, n, m in samples if n >= q * done]
         quarters.append(round(at[0], 1) if at else round(peak, 1))
+    stepped = summary["run"]["first_step_unix"]
     return {"scenes": scenes, "episodes": done, "wall_s": wall,
-            "first_episode_s": first[0] if first[0] is not None else wall,
+            "first_step_s": stepped - launched if stepped else wall,
+            "first_record_s": first[0] if first[0] is not None else wall,
             "episodes_per_hour": 3600.0 * done / wall, "peak_rss_mb": peak,
             "rss_mb_at_quarters": quarters, "houses": summary["run"]["houses"],
             "houses_loaded": summary["run"]["houses_loaded"],
@@ -124,19 +126,21 @@ def run(sources=DEFAULT_SOURCES, episodes: int = 48, batch_size: int = 8, seed: 
             row.update(source=source, scene_cache_state=cache)
             rows.append(row)
             print(f"  {source} ({cache} caches): {row['episodes']} episodes, "
-                  f"{row['episodes_per_hour']:.0f} ep/h, first at {row['first_episode_s']:.1f} s, "
+                  f"{row['episodes_per_hour']:.0f} ep/h, first step at {row['first_step_s']:.1f} s, "
                   f"peak {row['peak_rss_mb']:.0f} MB", flush=True)
     base = {r["scene_cache_state"]: r for r in rows if r["source"] == rows[0]["source"]}
     print(f"\n{episodes} episodes per source, batch {batch_size}, seed {seed}; "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores")
-    print("| source | houses (loaded) | caches | first episode (s) | episodes per hour | "
-          "vs first source | peak memory (MB) | memory at 25/50/75/100% (MB) | step compilations |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| source | houses (loaded) | caches | first step (s) | first record (s) | "
+          "episodes per hour | vs first source | peak memory (MB) | "
+          "memory at 25/50/75/100% (MB) | step compilations |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ratio = r["episodes_per_hour"] / base[r["scene_cache_state"]]["episodes_per_hour"]
         steps = sum(r["compilations"]["step per pool shape"].values())
         print(f"| {r['source']} | {r['houses']} ({r['houses_loaded']}) | {r['scene_cache_state']} "
-              f"| {r['first_episode_s']:.1f} | {r['episodes_per_hour']:.0f} | {ratio:.2f}x | "
+              f"| {r['first_step_s']:.1f} | {r['first_record_s']:.1f} | "
+              f"{r['episodes_per_hour']:.0f} | {ratio:.2f}x | "
               f"{r['peak_rss_mb']:.0f} | {' / '.join(f'{m:.0f}' for m in r['rss_mb_at_quarters'])} "
               f"| {steps} |")
     (out / "scale.json").write_text(json.dumps(rows, indent=2))

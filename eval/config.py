@@ -214,6 +214,8 @@ class RunConfig:
         episodes run instead of ``episodes`` sampled ones; None: sample.
       batch_size: episodes simulated at once (slots of the continuous batch).
       out: the output folder; checkpoint_every: finished episodes between checkpoints.
+      prefetch: convert the next house and sample its episodes on a background thread while
+        the current episodes run.
     """
 
     scenes: str = "procedural"
@@ -225,6 +227,7 @@ class RunConfig:
     batch_size: int = 8
     out: str = "runs/default"
     checkpoint_every: int = 10
+    prefetch: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

@@ -4,9 +4,9 @@ A run names its houses (a ``SceneCatalog``: names known, nothing converted) and 
 episodes each gets, or a fixed episode file. ``EpisodeFeed.next`` hands out one job at a time:
 it opens the next house that still has work (converts it, puts it in the agent's scene pool,
 samples its episodes, as ``sample_episodes`` would have up front), hands out its episodes
-longest first, and moves on. So only the houses of the episodes in flight are resident, a
-house loads once, and a 10,000-house source starts its first episode after converting one
-house. Which episodes a run holds does not depend on when they are sampled: a house's episodes
+longest first, and moves on, while a background thread already converts and samples the next
+house. So only the houses of the episodes in flight are resident, a house loads once, and a
+10,000-house source starts its first episode after converting one house. Which episodes a run holds does not depend on when they are sampled: a house's episodes
 come from its own generator (``sample_episodes``' (scene, seed)), and each episode's random
 streams from its own seed.
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Sequence
 
 import numpy as np
@@ -115,10 +116,13 @@ class EpisodeFeed:
       done: keys of episodes already finished (a resumed run): skipped, and a house with
         nothing left is not loaded.
       recorded: scenes whose scene-level error is already on disk.
+      prefetch: prepare the next house (convert it, sample its episodes) on a background
+        thread while the current episodes run.
     """
 
     def __init__(self, catalog, plans: Sequence[HousePlan], pool: ScenePool, seed: int,
-                 protocol, done: set[str] = frozenset(), recorded: set[str] = frozenset()):
+                 protocol, done: set[str] = frozenset(), recorded: set[str] = frozenset(),
+                 prefetch: bool = True):
         self.catalog, self.pool, self.seed, self.protocol = catalog, pool, seed, protocol
         self.plans = list(plans)
         self.done, self.recorded = set(done), set(recorded)
@@ -128,6 +132,8 @@ class EpisodeFeed:
         self._queue: list[EpisodeJob] = []
         self._held: int | None = None  # the pool slot of the house being handed out
         self._release: int | None = None
+        self._pending: dict[int, Future] = {}  # catalog index: (scene, episodes, error)
+        self._executor = ThreadPoolExecutor(1, "mvpnav-prefetch") if prefetch else None
 
     @property
     def exhausted(self) -> bool:
@@ -145,7 +151,7 @@ class EpisodeFeed:
             self.pool.release(self._release)
             self._release = None
         while not self._queue and self._next_plan < len(self.plans):
-            self._open(self.plans[self._next_plan])
+            self._open(self._next_plan)
             self._next_plan += 1
         if not self._queue:
             return None
@@ -154,31 +160,22 @@ class EpisodeFeed:
             self._release, self._held = self._held, None
         return job
 
-    def _open(self, plan: HousePlan) -> None:
-        """Load the house of ``plan`` into the pool and queue its unfinished episodes."""
-        keys = [f"{plan.name}/{e}" for e in plan.episode_ids]
-        if all(k in self.done for k in keys):
+    def _open(self, k: int) -> None:
+        """Put the house of plan ``k`` in the pool and queue its unfinished episodes; start
+        preparing the next house with work."""
+        plan = self.plans[k]
+        if not self._has_work(plan):
             return
-        try:
-            house = self.pool.acquire(plan.name, lambda: self.catalog.load(plan.index))
-        except LOAD_ERRORS as err:
-            source = self.catalog.entries[plan.index].source
-            self._scene_error(plan.name, f"malformed scene ({source}): {err}")
+        pending = self._pending.pop(plan.index, None)
+        scene, episodes, error = pending.result() if pending else self._prepare(plan)
+        self._prefetch_after(k)
+        if error is not None:
+            self._scene_error(plan.name, error)
             return
+        house = self.pool.acquire(plan.name, lambda: scene)
         scene = self.pool.scene(house)
-        proto = self.protocol
-        if plan.episodes is None:
-            try:
-                episodes = sample_episodes(scene, plan.count, self.seed,
-                                           min_geodesic=proto.min_geodesic,
-                                           max_geodesic=proto.max_geodesic,
-                                           view_point_radius=proto.view_point_radius)
-            except EpisodeSamplingError as err:
-                self.pool.release(house)
-                self._scene_error(plan.name, f"no episodes: {err.reason}")
-                return
-        else:
-            episodes = [ep for ep in plan.episodes if self._navigable_start(scene, ep)]
+        if plan.episodes is not None:
+            episodes = [ep for ep in episodes if self._navigable_start(scene, ep)]
         jobs = [EpisodeJob(f"{plan.name}/{ep.episode_id}", ep, scene,
                            episode_seed(self.seed, f"{plan.name}/{ep.episode_id}"))
                 for ep in episodes]
@@ -189,6 +186,47 @@ class EpisodeFeed:
         # popped from the end: the longest first, so a house's short episodes end its share
         self._queue = sorted(jobs, key=lambda j: (j.episode.geodesic_distance, j.key))
         self._held = house
+
+    def _has_work(self, plan: HousePlan) -> bool:
+        return any(f"{plan.name}/{e}" not in self.done for e in plan.episode_ids)
+
+    def _prepare(self, plan: HousePlan):
+        """(scene, episodes, None), or (None, None, why) for a house that does not load or
+        hosts no episode. Runs on the prefetch thread too: it reads the catalog and samples,
+        nothing the main thread touches meanwhile."""
+        try:
+            scene = self.catalog.load(plan.index)
+        except LOAD_ERRORS as err:
+            return None, None, f"malformed scene ({self.catalog.entries[plan.index].source}): {err}"
+        if plan.episodes is not None:
+            return scene, list(plan.episodes), None
+        proto = self.protocol
+        try:
+            episodes = sample_episodes(scene, plan.count, self.seed,
+                                       min_geodesic=proto.min_geodesic,
+                                       max_geodesic=proto.max_geodesic,
+                                       view_point_radius=proto.view_point_radius)
+        except EpisodeSamplingError as err:
+            return None, None, f"no episodes: {err.reason}"
+        return scene, episodes, None
+
+    def _prefetch_after(self, k: int) -> None:
+        """Prepare the next house with work after plan ``k`` on the background thread, so that
+        converting and sampling it overlaps the episodes in flight."""
+        if self._executor is None:
+            return
+        k += 1
+        while k < len(self.plans) and not self._has_work(self.plans[k]):
+            k += 1
+        if k < len(self.plans) and self.plans[k].index not in self._pending:
+            self._pending[self.plans[k].index] = self._executor.submit(self._prepare,
+                                                                       self.plans[k])
+
+    def close(self) -> None:
+        """Stop the prefetch thread (a prepared house not yet opened is dropped)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
 
     def _navigable_start(self, scene, ep: Episode) -> bool:
         """Whether ``ep`` starts on a navigable cell of ``scene``; records it if not."""

@@ -72,7 +72,7 @@ def _fingerprint(cfg: EvalConfig, keys) -> str:
     """What fixes a run's results: the config less where it is written and its batch size (an
     episode's result does not depend on it), and the episode list."""
     d = config_to_dict(cfg)
-    for key in ("out", "batch_size", "checkpoint_every"):
+    for key in ("out", "batch_size", "checkpoint_every", "prefetch"):
         d["run"].pop(key, None)
     return json.dumps({"config": d, "jobs": list(keys)}, sort_keys=True)
 
@@ -103,7 +103,8 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
     reasoner = make_reasoner_from_config(cfg)
     settings = settings_from_config(cfg)
     agent = BatchAgent(settings, geometry, segmentation, reasoner, run.batch_size)
-    feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg))
+    feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg),
+                       prefetch=run.prefetch)
     files = RunFiles(out, _fingerprint(cfg, feed.keys + [f"{e['scene_id']}/{e['episode_id']}"
                                                          for e in errors]))
     sample = feed.keys[:cfg.agent.trajectory_samples]
@@ -141,6 +142,7 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
         "wall_s": wall, "episodes_run": ran,
         "episodes_per_hour": 3600.0 * ran / wall if wall > 0 else None,
         "first_record_s": first[0] if first else None,
+        "first_step_unix": scheduler.first_step,
         "houses": len(catalog), "houses_loaded": agent.pool.loads,
         "scene_cache": {"hits": catalog.cache_hits, "misses": catalog.cache_misses},
         "pool": {"slots": agent.pool.capacity, "shapes": [list(x) for x in agent.pool.shapes]},

@@ -19,6 +19,7 @@ import json
 import os
 import signal
 import threading
+import time
 import zlib
 from pathlib import Path
 from typing import Callable, Sequence
@@ -170,6 +171,7 @@ class Scheduler:
         self._index = {key: k for k, key in enumerate(feed.keys)}
         self.finished = np.zeros(len(feed.keys), bool)
         self.written = 0
+        self.first_step: float | None = None  # time.time() when the first step returned
 
     def restore(self) -> list[dict]:
         """Pick up the folder's finished episodes (for ``--resume``); returns their records.
@@ -215,6 +217,8 @@ class Scheduler:
                 if not self.agent.busy and self.feed.exhausted:
                     break
                 outcomes = self.agent.step()
+                if self.first_step is None:
+                    self.first_step = time.time()
                 for outcome in outcomes:
                     if outcome.job.key in self.sample and outcome.record["error"] is None:
                         self.files.save_sample(outcome)
@@ -224,6 +228,7 @@ class Scheduler:
             raise
         finally:
             interrupted.restore()
+            self.feed.close()
         self.files.save_state(self.finished, self.written)
 
     def _write_all(self, records: list[dict]) -> None:

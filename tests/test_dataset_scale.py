@@ -135,3 +135,33 @@ def test_an_episode_file_runs_exactly_the_sampled_episodes(tmp_path):
     assert "not navigable" in from_file["procedural_3/7"]["error"]
     assert cli.main(["eval", *run, "--episodes", "3", "--episodes-file", str(episodes),
                      "--out", str(tmp_path / "both")]) == 2
+
+
+def _feed_jobs(prefetch: bool):
+    """Every job a feed hands out over procedural:3 (6 episodes, the second house finished)."""
+    from eval.episode_feed import EpisodeFeed
+    from eval.protocol import Protocol
+    from eval.scene_catalog import open_catalog
+
+    catalog = open_catalog("procedural:3", seed=7, cache_dir=None)
+    pool = ScenePool(2, batch_size=1)
+    done = {"procedural_8/0", "procedural_8/1"}  # finished already: never loaded
+    feed = EpisodeFeed(catalog, plan_sampled(catalog.names(), 6), pool, 0, Protocol(),
+                       done=done, prefetch=prefetch)
+    jobs = []
+    while (job := feed.next()) is not None:
+        jobs.append(job)
+        pool.release(pool.acquire(job.episode.scene_id, job.load_scene))  # as the agent does
+    feed.close()
+    assert pool.loads == 2 and catalog.cache_misses == 2 and feed.exhausted
+    return jobs
+
+
+def test_the_feed_hands_out_house_by_house_longest_first_with_or_without_prefetch():
+    jobs = _feed_jobs(prefetch=True)
+    assert [j.key.split("/")[0] for j in jobs] == ["procedural_7"] * 2 + ["procedural_9"] * 2
+    for house in ("procedural_7", "procedural_9"):
+        lengths = [j.episode.geodesic_distance for j in jobs if j.key.startswith(house)]
+        assert lengths == sorted(lengths, reverse=True)
+    assert [(j.key, j.episode, j.seed) for j in jobs] == \
+        [(j.key, j.episode, j.seed) for j in _feed_jobs(prefetch=False)]
