@@ -102,9 +102,11 @@ def _one_run(scenes: str, asset_db: str | None, episodes: int, batch_size: int, 
 
 def run(sources=DEFAULT_SOURCES, episodes: int = 48, batch_size: int = 8, seed: int = 0,
         out: Path = Path("bench-results/scale"), procthor: Path | None = None,
-        overrides: list[str] | None = None) -> list[dict]:
-    """Run every source twice (cold scene cache, then warm), print the table, write
-    ``out/scale.json``; returns the rows."""
+        overrides: list[str] | None = None, passes: int = 2) -> list[dict]:
+    """Run every source ``passes`` times (1: a cold scene cache; 2: then warm), print the
+    table, write ``out/scale.json``; returns the rows."""
+    if passes not in (1, 2):
+        raise ValueError(f"bench scale: passes must be 1 or 2, got {passes}")
     out = Path(out).absolute()
     out.mkdir(parents=True, exist_ok=True)
     xla, scene_cache = out / "xla", out / "scenes"
@@ -120,7 +122,7 @@ def run(sources=DEFAULT_SOURCES, episodes: int = 48, batch_size: int = 8, seed: 
                 continue
             scenes, asset_db = str(procthor / "dev"), str(procthor / "asset-database.json")
         shutil.rmtree(scene_cache, ignore_errors=True)
-        for cache in ("cold", "warm"):
+        for cache in ("cold", "warm")[:passes]:
             row = _one_run(scenes, asset_db, episodes, batch_size, seed, out / "run", env,
                            list(overrides or []))
             row.update(source=source, scene_cache_state=cache)

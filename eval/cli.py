@@ -110,6 +110,8 @@ def _parser() -> argparse.ArgumentParser:
     sc.add_argument("--seed", type=int, default=0)
     sc.add_argument("--procthor", type=Path, default=DEFAULT_PROCTHOR)
     sc.add_argument("--out", type=Path, default=Path("bench-results/scale"))
+    sc.add_argument("--passes", type=int, default=2,
+                    help="runs per source: 1 (cold scene cache) or 2 (then warm)")
     sc.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     b = bench_sub.add_parser("eval", help="episodes per hour: the batched agent against the "
                              "sequential reference loop")
@@ -223,7 +225,7 @@ def _run(args: argparse.Namespace) -> int:
         from . import bench_scale
 
         bench_scale.run(args.sources.split(","), args.episodes, args.batch_size, args.seed,
-                        args.out, args.procthor, list(args.overrides))
+                        args.out, args.procthor, list(args.overrides), args.passes)
     elif args.command == "bench" and args.target == "kernels":
         from mvpnav_jax import configure_host_devices
 
