@@ -139,6 +139,7 @@ class BatchAgent:
       batch_size: B.
       camera: the camera (at the protocol's height).
       pool: the resident scenes (default: B + 1 slots, a house per slot and the next one).
+      cell_size: metres per map cell, the houses' (for the default pool).
     """
 
     def __init__(self, settings: AgentSettings, geometry, segmentation, reasoner: Reasoner,
@@ -151,7 +152,7 @@ class BatchAgent:
         self.sim_config = settings.protocol.sim_config()
         self.pool = pool or ScenePool(B + 1, B, cell_size)
         self.cell = self.pool.cell_size
-        self.shape = (0, 0)  # the maps' storage, grown with the pool
+        self.shape = (0, 0)  # the maps' storage: the largest slot map so far
         self.planner = Planner(self.cell, settings.params, B,
                                floor_check=settings.semantic_reprojection,
                                footprint=settings.protocol.agent_radius)
@@ -203,9 +204,8 @@ class BatchAgent:
             return
         B = self.B
         pad = lambda a, fill: np.pad(a, ((0, 0), (0, H - a.shape[1]), (0, W - a.shape[2])),  # noqa: E731
-                                     constant_values=fill) if a is not None else None
-        old = getattr(self, "obstacle", None)
-        if old is None:
+                                     constant_values=fill)
+        if not hasattr(self, "obstacle"):
             self.obstacle = np.zeros((B, H, W), bool)  # inflated, with collisions: the planner's
             self.occupied = np.zeros((B, H, W), bool)  # seen obstacle cells, not inflated
             self.unknown = np.ones((B, H, W), bool)
