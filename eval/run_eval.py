@@ -121,7 +121,8 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
     def on_record(record):
         if not first:
             first.append(time.perf_counter() - started)
-        bar.update(record) if progress else None
+        if progress:
+            bar.update(record)
 
     scheduler.on_record = on_record
     try:

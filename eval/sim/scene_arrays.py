@@ -19,7 +19,7 @@ import numpy as np
 
 from eval.scenes import Scene
 
-__all__ = ["SceneArrays", "stack_scenes"]
+__all__ = ["SceneArrays", "stack_host", "stack_scenes"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +79,15 @@ def _pad(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 def stack_scenes(scenes: list[Scene | None], shape: tuple[int, int] | None = None, *,
                  bands: int | None = None, instances: int | None = None,
                  cell_size: float | None = None) -> SceneArrays:
-    """Stack scenes into one ``SceneArrays``.
+    """``stack_host`` as device arrays."""
+    return jax.tree_util.tree_map(jnp.asarray, stack_host(
+        scenes, shape, bands=bands, instances=instances, cell_size=cell_size))
+
+
+def stack_host(scenes: list[Scene | None], shape: tuple[int, int] | None = None, *,
+               bands: int | None = None, instances: int | None = None,
+               cell_size: float | None = None) -> SceneArrays:
+    """Stack scenes into one ``SceneArrays`` of host (numpy) arrays.
 
     Args:
       scenes: scenes with the same cell size; None stands for an empty slot (void: no floor,
@@ -107,11 +115,11 @@ def stack_scenes(scenes: list[Scene | None], shape: tuple[int, int] | None = Non
     M = max([len(s.objects) + 1 for s in real] + [instances or 1])
 
     def stack(get, dtype, tail=(H, W)):
-        return jnp.asarray(np.stack([np.zeros(tail, dtype) if s is None
-                                     else _pad(np.asarray(get(s), dtype), tail) for s in scenes]))
+        return np.stack([np.zeros(tail, dtype) if s is None
+                         else _pad(np.asarray(get(s), dtype), tail) for s in scenes])
 
     def per_scene(get):
-        return jnp.asarray([0.0 if s is None else get(s) for s in scenes], jnp.float32)
+        return np.asarray([0.0 if s is None else get(s) for s in scenes], np.float32)
 
     return SceneArrays(
         floor=stack(lambda s: s.floor, bool),
@@ -124,7 +132,7 @@ def stack_scenes(scenes: list[Scene | None], shape: tuple[int, int] | None = Non
         solid_top=per_scene(lambda s: float(np.max(s.band_hi, initial=0.0))),
         instance_category=stack(lambda s: s.object_categories(), np.int32, (M,)),
         navigable=stack(lambda s: s.navigable, bool),
-        origin=jnp.asarray([(0.0, 0.0) if s is None else s.grid.origin for s in scenes],
-                           jnp.float32).reshape(len(scenes), 2),
+        origin=np.asarray([(0.0, 0.0) if s is None else s.grid.origin for s in scenes],
+                          np.float32).reshape(len(scenes), 2),
         cell_size=float(cell),
     )

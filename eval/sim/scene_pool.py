@@ -24,7 +24,7 @@ import numpy as np
 from eval.scenes import Scene
 from mvpnav_jax import replicate
 
-from .scene_arrays import SceneArrays, stack_scenes
+from .scene_arrays import SceneArrays, stack_host
 
 __all__ = ["ScenePool", "PoolFullError", "bucket", "SHAPE_STEP"]
 
@@ -146,12 +146,12 @@ class ScenePool:
             self.shapes.append(self.shape)
             self._rebuild()
             return
-        one = stack_scenes([scene], self.shape, bands=self.bands, instances=self.instances)
-        self.arrays = self._write(self.arrays, np.int32(k), jax.tree_util.tree_map(np.asarray, one))
+        one = stack_host([scene], self.shape, bands=self.bands, instances=self.instances)
+        self.arrays = self._write(self.arrays, np.int32(k), one)
 
     def _rebuild(self) -> None:
         """All slots at the pool's (new) shape: resident houses padded, free slots void."""
         scenes = [r.scene if r is not None else None for r in self.residents]
-        stacked = stack_scenes(scenes, self.shape, bands=self.bands, instances=self.instances,
-                               cell_size=self.cell_size)
+        stacked = stack_host(scenes, self.shape, bands=self.bands, instances=self.instances,
+                             cell_size=self.cell_size)
         self.arrays = replicate(stacked, self.batch_size)
