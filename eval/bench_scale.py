@@ -6,8 +6,9 @@ scene cache (every house converted), then again with the conversion cache and JA
 cache warm. Per run it prints the time from the process's start to its first finished episode,
 episodes per hour over the whole process (start-up included), the peak resident memory of the
 process (``ru_maxrss`` from ``wait4``) and how memory moved during the run: the resident set
-sampled every half second, reported at each quarter of the episodes, so a long run shows whether
-it is flat after warm-up. Ratios are against the first source.
+sampled every half second, reported at each quarter of the episodes (with the time each quarter
+was reached), so a long run shows whether it is flat after warm-up; ``scale.json`` keeps the curve
+every 10 s. Ratios are against the first source.
 
 The compilation cache is a folder of the benchmark's own (``--out``/xla), empty at the start: the
 first run of the first source compiles, later runs load what they need.
@@ -83,16 +84,23 @@ def _one_run(scenes: str, asset_db: str | None, episodes: int, batch_size: int, 
     summary = json.loads((out / "summary.json").read_text())
     done = summary["run"]["episodes_run"]
     peak = usage.ru_maxrss / 1024.0  # kB on Linux
-    quarters = []
+    quarters, reached = [], []
     for q in (0.25, 0.5, 0.75, 1.0):
-        at = [m for _, n, m in samples if n >= q * done]
-        quarters.append(round(at[0], 1) if at else round(peak, 1))
+        at = [(t, m) for t, n, m in samples if n >= q * done]
+        quarters.append(round(at[0][1], 1) if at else round(peak, 1))
+        reached.append(round(at[0][0], 1) if at else round(wall, 1))
+    curve, last = [], -1e9  # (seconds, records, MB) every 10 s: the memory curve of a long run
+    for t, n, m in samples:
+        if t - last >= 10.0:
+            curve.append((round(t, 1), n, round(m, 1)))
+            last = t
     stepped = summary["run"]["first_step_unix"]
     return {"scenes": scenes, "episodes": done, "wall_s": wall,
             "first_step_s": stepped - launched if stepped else wall,
             "first_record_s": first[0] if first[0] is not None else wall,
             "episodes_per_hour": 3600.0 * done / wall, "peak_rss_mb": peak,
-            "rss_mb_at_quarters": quarters, "houses": summary["run"]["houses"],
+            "rss_mb_at_quarters": quarters, "seconds_at_quarters": reached,
+            "rss_curve": curve, "houses": summary["run"]["houses"],
             "houses_loaded": summary["run"]["houses_loaded"],
             "scene_cache": summary["run"]["scene_cache"],
             "pool_shapes": summary["run"]["pool"]["shapes"],
@@ -135,8 +143,8 @@ def run(sources=DEFAULT_SOURCES, episodes: int = 48, batch_size: int = 8, seed: 
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores")
     print("| source | houses (loaded) | caches | first step (s) | first record (s) | "
           "episodes per hour | vs first source | peak memory (MB) | "
-          "memory at 25/50/75/100% (MB) | step compilations |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "memory at 25/50/75/100% (MB) | time to 25/50/75/100% (s) | step compilations |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ratio = r["episodes_per_hour"] / base[r["scene_cache_state"]]["episodes_per_hour"]
         steps = sum(r["compilations"]["step per pool shape"].values())
@@ -144,6 +152,6 @@ def run(sources=DEFAULT_SOURCES, episodes: int = 48, batch_size: int = 8, seed: 
               f"| {r['first_step_s']:.1f} | {r['first_record_s']:.1f} | "
               f"{r['episodes_per_hour']:.0f} | {ratio:.2f}x | "
               f"{r['peak_rss_mb']:.0f} | {' / '.join(f'{m:.0f}' for m in r['rss_mb_at_quarters'])} "
-              f"| {steps} |")
+              f"| {' / '.join(f'{t:.0f}' for t in r['seconds_at_quarters'])} | {steps} |")
     (out / "scale.json").write_text(json.dumps(rows, indent=2))
     return rows
