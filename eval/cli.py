@@ -210,8 +210,7 @@ def _run(args: argparse.Namespace) -> int:
             from .run_eval import print_results, run_eval
 
             summary = run_eval(cfg, resume=args.resume)
-            print_results(summary)
-            print(f"results in {cfg.run.out}/ (episodes.jsonl, summary.json, report.md)")
+            print_results(summary, cfg.run.out)
         elif args.command == "ablate":
             from .ablate import run_ablations
 

@@ -183,8 +183,9 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
     fallbacks, the plots and the config.
 
     Args:
-      plots: caption -> image file. Existing files are embedded as links relative to
-        ``out_dir``; a missing one is listed as not written.
+      plots: caption -> image file, absolute or relative to ``out_dir`` (not to the working
+        folder). Existing files are embedded as links relative to ``out_dir``; a missing one is
+        listed as not written.
 
     Returns:
       The report's path.
@@ -217,8 +218,9 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
     if plots:
         parts.append("## Plots")
         for caption, file in plots.items():
-            if Path(file).exists():
-                rel = Path(os.path.relpath(Path(file).resolve(), out_dir.resolve())).as_posix()
+            image = out_dir / file  # an absolute file stays itself
+            if image.exists():
+                rel = Path(os.path.relpath(image.resolve(), out_dir.resolve())).as_posix()
                 parts.append(f"![{caption}]({rel})")
             else:
                 parts.append(f"_{caption}: not written ({file})_")

@@ -140,7 +140,7 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
                         notes)
     ran = int(scheduler.finished.sum()) - len(kept)
     summary["run"] = {
-        "wall_s": wall, "episodes_run": ran,
+        "wall_s": wall, "episodes_run": ran, "episodes_kept": len(kept),
         "episodes_per_hour": 3600.0 * ran / wall if wall > 0 else None,
         "first_record_s": first[0] if first else None,
         "first_step_unix": scheduler.first_step,
@@ -190,6 +190,22 @@ def _plots(files: RunFiles, summary: dict, catalog, sample, cfg: EvalConfig) -> 
     return {name: str(Path(p).relative_to(out)) for name, p in plots.items()}
 
 
-def print_results(summary: dict, stream=sys.stdout) -> None:
-    """The headline table."""
+def print_results(summary: dict, out: str | Path, stream=sys.stdout) -> None:
+    """The headline table, then how long the run took and where its report is."""
     print(results_table(summary), file=stream)
+    print(run_footer(summary, out), file=stream)
+
+
+def run_footer(summary: dict, out: str | Path) -> str:
+    """``100 episodes in 5 min 50 s (1029 episodes per hour); report: runs/x/report.md``; a
+    resumed run also says how many records it kept."""
+    run = summary["run"]
+    minutes, seconds = divmod(round(run["wall_s"]), 60)
+    took = f"{minutes} min {seconds} s" if minutes else f"{seconds} s"
+    rate = run["episodes_per_hour"]
+    line = f"{run['episodes_run']} episodes in {took}"
+    if rate:
+        line += f" ({rate:.0f} episodes per hour)"
+    if run.get("episodes_kept"):
+        line += f", {run['episodes_kept']} kept from before"
+    return f"{line}; report: {Path(out) / 'report.md'}"

@@ -2,6 +2,7 @@
 config errors, and a malformed scene among good ones."""
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -43,6 +44,7 @@ def sequential(tmp_path_factory):
 
 
 def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_path, monkeypatch):
+    """Also a relative ``--out``, as the README's commands give it: the report's links hold."""
     starts = []
     original = BatchAgent.start
 
@@ -51,7 +53,8 @@ def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_pa
         return original(self, slot, job, snapshot)
 
     monkeypatch.setattr(BatchAgent, "start", start)
-    summary = run_eval(load_config(None, QUICK + ["run.batch_size=2", f"run.out={tmp_path}"]),
+    monkeypatch.chdir(tmp_path.parent)
+    summary = run_eval(load_config(None, QUICK + ["run.batch_size=2", f"run.out={tmp_path.name}"]),
                        progress=False)
     # three episodes on two slots: a freed slot took the third
     assert len(starts) == 3 and len({slot for slot, _ in starts}) == 2
@@ -70,6 +73,10 @@ def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_pa
     assert summary["num_episodes"] == 3
     for name in ("summary.json", "report.md", "plots/per_category.png", "plots/trajectories.png"):
         assert (tmp_path / name).stat().st_size > 0, name
+    report = (tmp_path / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+    assert len(links) >= 3 and "not written" not in report  # bars, trajectories, a value map
+    assert all((tmp_path / link).stat().st_size > 0 for link in links)
     written = json.loads((tmp_path / "summary.json").read_text())
     assert written["protocol"]["max_steps"] == 40 and written["config"]["run"]["batch_size"] == 2
 
@@ -102,6 +109,10 @@ def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
     again = subprocess.run(command + ["--resume"], cwd=REPO, capture_output=True, text=True,
                            timeout=600)
     assert again.returncode == 0, again.stderr[-2000:]
+    # the run ends with its time, its rate and where its report is
+    footer = (rf"\n{4 - done} episodes in (\d+ min )?\d+ s \(\d+ episodes per hour\), "
+              rf"{done} kept from before; report: {re.escape(str(out / 'report.md'))}\n")
+    assert re.search(footer, again.stdout), again.stdout[-500:]
     resumed = _records(out)
     keys = [(r["scene_id"], r["episode_id"]) for r in resumed]
     assert len(keys) == len(set(keys)) == 4  # nothing lost, nothing run twice
