@@ -1,9 +1,9 @@
-# The built-in defaults, every key written out (eval/config.py; tests check this file equals them).
+# The built-in defaults, every key written out (eval/run/config.py; tests check this file equals them).
 # Compose another config from it with `defaults: [default.yaml]`; override any key on the command
 # line as section.key=value, e.g. `run.batch_size=16 protocol.name=mvpnav_release`.
 
 protocol:
-  name: habitat              # preset of eval.protocol.PRESETS: habitat, mvpnav_release
+  name: habitat              # preset of eval.world.protocol.PRESETS: habitat, mvpnav_release
   # null keeps the preset's value; a number replaces it (metres, degrees, steps).
   success_distance: null     # habitat 0.1 m to a view point; mvpnav_release 1.0 m
   view_point_radius: null    # view points within this distance of the object (1.0 m)

@@ -1,6 +1,6 @@
 """Depth images to world points: ``p = z K^-1 [u, v, 1]^T`` moved to the world by the camera pose.
 
-Pixel (u, v) is (column, row) with pixel centres at integer coordinates, as ``eval.sim.render``
+Pixel (u, v) is (column, row) with pixel centres at integer coordinates, as ``eval.world.sim.render``
 draws them; depth is z-depth along the optical axis (OpenCV camera axes). Legend as in
 ``perception.types``; ``h', w'`` are the image rows and columns kept by ``stride``.
 """

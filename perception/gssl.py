@@ -26,7 +26,7 @@ Choices the paper leaves open:
 - Distinct frames: an association counts a new frame only when its frame id is past the entity's
   last one, so a frame re-processed in a later stage's overlap is not counted twice.
 
-Category counts and names come from the caller (``eval.scenes.vocabulary``): importing that
+Category counts and names come from the caller (``eval.world.scenes.vocabulary``): importing that
 package loads the planner, and with it JAX, which perception leaves to its DLPack export.
 
 Legend: ``B`` episodes, ``N`` entity slots, ``C`` categories, ``T`` frames, ``D`` detections per
@@ -42,7 +42,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from eval.scenes.vocabulary import CATEGORIES
+from eval.world.scenes.vocabulary import CATEGORIES
 
 from .instances import DetectionBoxes
 from .obb import _footprint_parts, _footprint_parts_np, _iou_of_parts_np, canonical_yaw, pack_boxes

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-from eval.scenes.vocabulary import CATEGORIES
+from eval.world.scenes.vocabulary import CATEGORIES
 
 from .gssl import CLS_TYPES, GSSL, MIN_FRAMES, confirmed
 

@@ -12,7 +12,7 @@ What a point says about its cell, by its height z above the floor (world z up):
   the ray crossed it (a horizontal camera's rays pass over tables), so sweeping rays would call
   cells explored without evidence of their floor.
 - obstacle: seen, inside the obstacle band ``band[0] < z`` (bands from ``MAX_CLIMB`` = 0.10 m up
-  to the agent's height 0.88 m block its body, as ``eval.scenes.Scene.obstacle``; the margin above
+  to the agent's height 0.88 m block its body, as ``eval.world.scenes.Scene.obstacle``; the margin above
   absorbs depth noise at the top of the band), and not a floor-mask pixel. A surface seen from
   outside bounds a solid behind it, so given the camera centres, obstacle points are pushed
   ``nudge`` metres further along their ray (in the floor plane) before binning: a face lying on a
@@ -367,7 +367,7 @@ def inflate(obstacle: torch.Tensor, agent_radius: float, cell_size: float) -> to
 
     A cell is blocked when its centre lies within ``agent_radius`` of an obstacle cell's edge, i.e.
     its centre distance to an obstacle cell's centre is below ``agent_radius + cell_size / 2``:
-    the same rule as ``eval.scenes.Scene.navigable`` (the free space eroded by the radius).
+    the same rule as ``eval.world.scenes.Scene.navigable`` (the free space eroded by the radius).
     """
     return dilate(obstacle, _disc(agent_radius / cell_size + 0.5, obstacle.device))
 

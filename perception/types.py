@@ -2,10 +2,10 @@
 
 Legend: ``B`` episodes, ``T`` frames in a stage (at most ``MAX_STAGE_FRAMES``), ``h, w`` image,
 ``D`` detections per frame (padded), ``N`` GSSL entities (padded), ``C`` categories
-(``eval.scenes.vocabulary.CATEGORIES``), ``H, W`` the map grid.
+(``eval.world.scenes.vocabulary.CATEGORIES``), ``H, W`` the map grid.
 
 Frames: x, y on the floor and z up in the world; cameras use OpenCV axes (x right, y down,
-z forward), and a pose is world-from-camera, as ``eval.sim.render`` writes them.
+z forward), and a pose is world-from-camera, as ``eval.world.sim.render`` writes them.
 """
 
 from __future__ import annotations

@@ -6,12 +6,12 @@ import tempfile
 
 # Two host devices, so the sharded batching strategy is exercised; must precede importing jax.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-# The agent's commands keep compiled kernels on disk (eval.cli.compilation_cache_dir): the suite's
+# The agent's commands keep compiled kernels on disk (eval.run.cli.compilation_cache_dir): the suite's
 # go to one temporary folder, shared with its subprocesses, not to the user's cache.
 if "MVPNAV_JAX_CACHE" not in os.environ:
     os.environ["MVPNAV_JAX_CACHE"] = tempfile.mkdtemp(prefix="mvpnav-xla-")
     atexit.register(shutil.rmtree, os.environ["MVPNAV_JAX_CACHE"], ignore_errors=True)
-# and the converted houses (eval.scene_catalog) to another
+# and the converted houses (eval.world.scene_catalog) to another
 if "MVPNAV_SCENE_CACHE" not in os.environ:
     os.environ["MVPNAV_SCENE_CACHE"] = tempfile.mkdtemp(prefix="mvpnav-scenes-")
     atexit.register(shutil.rmtree, os.environ["MVPNAV_SCENE_CACHE"], ignore_errors=True)
@@ -20,7 +20,7 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
-from eval.planner_maps import PlannerMap, planner_map  # noqa: E402
+from eval.bench.planner_maps import PlannerMap, planner_map  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 PROCTHOR = SHARED / "scenes" / "procthor"
@@ -35,7 +35,7 @@ def procthor_scenes():
     """ProcTHOR dev houses as Scenes, 480x480 at 5 cm (a few, to keep the suite quick)."""
     if not procthor_available():
         pytest.skip(f"ProcTHOR houses not found under {PROCTHOR}")
-    from eval.scenes.procthor import load_asset_db, load_procthor
+    from eval.world.scenes.procthor import load_asset_db, load_procthor
 
     db = load_asset_db(PROCTHOR / "asset-database.json")
     return [load_procthor(PROCTHOR / "dev" / f"{name}.json", db, shape=(480, 480))[0][0]
@@ -51,7 +51,7 @@ def house_maps(procthor_scenes) -> list[PlannerMap]:
 @pytest.fixture(scope="session")
 def synthetic_maps() -> list[PlannerMap]:
     """Procedural houses, 480x480 at 5 cm."""
-    from eval.scenes.procedural import generate_house
+    from eval.world.scenes.procedural import generate_house
 
     return [planner_map(generate_house(seed, num_rooms=6).centred((480, 480)), seen_radius=5.0,
                         seed=seed) for seed in (1, 2)]

@@ -8,9 +8,9 @@ import torch
 from eval.agent import AgentSettings, BatchAgent, EpisodeJob
 from eval.agent.batch_agent import JUDGE, NAVIGATE, SCAN
 from eval.agent.mapping import approach_point, box_distance, frontier_sectors, target_gap
-from eval.episodes import sample_episodes
-from eval.scenes.procedural import generate_house
-from eval.scheduler import episode_seed
+from eval.world.episodes import sample_episodes
+from eval.world.scenes.procedural import generate_house
+from eval.run.scheduler import episode_seed
 from perception import gssl as G
 from perception.backends import make_backends
 from perception.occupancy import inflate
@@ -281,7 +281,7 @@ def test_a_collision_that_closes_g_mid_ends_the_stage(house):
 def test_a_free_slot_is_not_rendered(house):
     # under lax.map the renderer skips the slots whose episode is over (their frame is blank);
     # a busy slot's frame is the renderer's
-    from eval.sim import render, stack_scenes
+    from eval.world.sim import render, stack_scenes
     from mvpnav_jax import resolve_strategy
 
     agent = _agent(house, batch_size=2)

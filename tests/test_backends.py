@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import torch
 
-from eval.scenes.procedural import generate_house
-from eval.scenes.vocabulary import CATEGORIES, FLOOR, category_id
-from eval.sim import CameraConfig, render_batch, stack_scenes
+from eval.world.scenes.procedural import generate_house
+from eval.world.scenes.vocabulary import CATEGORIES, FLOOR, category_id
+from eval.world.sim import CameraConfig, render_batch, stack_scenes
 from perception.backends import (SIMILAR_CATEGORIES, BackendUnavailable, DepthAnything3Geometry,
                                  GeometryBackend, GroundedSAMSegmentation, LightGlueMatcher,
                                  RenderedStage, SegmentationBackend, SimulatedGeometry,

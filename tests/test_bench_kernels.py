@@ -3,8 +3,8 @@ import json
 
 import pytest
 
-from eval import bench_kernels
-from eval.cli import main
+from eval.bench import kernels as bench_kernels
+from eval.run.cli import main
 
 from .conftest import PROCTHOR, procthor_available
 

@@ -2,7 +2,7 @@
 import json
 import math
 
-from eval.cli import main
+from eval.run.cli import main
 
 
 def test_bench_perception_writes_times_and_scores(tmp_path, capsys):

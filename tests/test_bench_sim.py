@@ -1,7 +1,7 @@
 """mvpnav bench sim: the command runs, writes its figures, and times what it claims to."""
 import json
 
-from eval.cli import main
+from eval.run.cli import main
 
 
 def test_bench_sim_writes_a_row_per_batch_size(tmp_path, capsys):

@@ -6,10 +6,10 @@ import math
 import pytest
 import yaml
 
-from eval.config import (CONFIG_DIR, ConfigError, EvalConfig, apply_overrides, backend_specs,
+from eval.run.config import (CONFIG_DIR, ConfigError, EvalConfig, apply_overrides, backend_specs,
                          config_to_dict, load_ablations, load_config, planner_params, protocol_of,
                          simulated_perception_config)
-from eval.protocol import PRESETS
+from eval.world.protocol import PRESETS
 from mvpnav_jax import PlannerParams
 from perception.backends import SimulatedPerceptionConfig
 

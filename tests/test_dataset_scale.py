@@ -7,12 +7,12 @@ import jax
 import numpy as np
 import pytest
 
-from eval import cli
-from eval.config import load_config
-from eval.episode_feed import plan_sampled
-from eval.run_eval import run_eval
-from eval.scenes.procedural import generate_house
-from eval.sim import PoolFullError, ScenePool, reset, stack_scenes, step
+from eval.run import cli
+from eval.run.config import load_config
+from eval.run.episode_feed import plan_sampled
+from eval.run.evaluate import run_eval
+from eval.world.scenes.procedural import generate_house
+from eval.world.sim import PoolFullError, ScenePool, reset, stack_scenes, step
 
 QUICK = ["protocol.max_steps=20", "agent.trajectory_samples=0", "agent.value_map_snapshots=0"]
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "path_length",
@@ -139,9 +139,9 @@ def test_an_episode_file_runs_exactly_the_sampled_episodes(tmp_path):
 
 def _feed_jobs(prefetch: bool):
     """Every job a feed hands out over procedural:3 (6 episodes, the second house finished)."""
-    from eval.episode_feed import EpisodeFeed
-    from eval.protocol import Protocol
-    from eval.scene_catalog import open_catalog
+    from eval.run.episode_feed import EpisodeFeed
+    from eval.world.protocol import Protocol
+    from eval.world.scene_catalog import open_catalog
 
     catalog = open_catalog("procedural:3", seed=7, cache_dir=None)
     pool = ScenePool(2, batch_size=1)

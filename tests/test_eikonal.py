@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import mvpnav_jax as mj
-from eval import reference_planner as ref
+from eval.bench import reference_planner as ref
 
 solve = jax.jit(mj.eikonal_solve, static_argnames=("max_iters",))
 

@@ -1,4 +1,4 @@
-"""eval.episodes and eval.habitat_io: view points, geodesic goal fields (against scikit-fmm and
+"""eval.world.episodes and eval.world.habitat_io: view points, geodesic goal fields (against scikit-fmm and
 hand-worked corridors), the episode sampler, and Habitat ObjectNav json.gz files."""
 
 import gzip
@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval import episodes as E
-from eval import habitat_io as H
-from eval import reference_planner as ref
-from eval.scenes import Door, Room, Scene, SceneObject, Wall
+from eval.world import episodes as E
+from eval.world import habitat_io as H
+from eval.bench import reference_planner as ref
+from eval.world.scenes import Door, Room, Scene, SceneObject, Wall
 from mvpnav_jax import GridSpec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -225,7 +225,7 @@ def test_house_fields_match_skfmm():
 
 
 def test_geodesic_distance_matches_skfmm_on_a_procedural_house():
-    from eval.scenes.procedural import generate_house
+    from eval.world.scenes.procedural import generate_house
 
     fp = generate_house(3)
     free = fp.free
@@ -310,7 +310,7 @@ def test_sampler_is_deterministic_from_scene_and_seed():
     assert [e.start_position for e in b] != [e.start_position for e in a]
     # the same in a fresh process with another hash seed
     code = ("import sys; sys.path.insert(0, %r); from tests.test_episodes import house; "
-            "from eval.episodes import sample_episodes; "
+            "from eval.world.episodes import sample_episodes; "
             "print(repr([tuple(vars(e).values()) for e in sample_episodes(house(), 12, 7)]))"
             % str(ROOT))
     env = {**os.environ, "PYTHONHASHSEED": "12345", "JAX_PLATFORMS": "cpu"}
@@ -354,7 +354,7 @@ def test_sampler_errors():
 @pytest.mark.skipif(not (PROCTHOR / "asset-database.json").is_file(),
                     reason=f"ProcTHOR houses not found under {PROCTHOR}")
 def test_on_a_procthor_house():
-    from eval.scenes.procthor import load_procthor
+    from eval.world.scenes.procthor import load_procthor
 
     (scene,), _ = load_procthor(PROCTHOR / "dev" / "house_7.json",
                                 PROCTHOR / "asset-database.json", shape=(480, 480))

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from eval import cli
+from eval.run import cli
 from eval.agent import BatchAgent
-from eval.config import load_config
-from eval.run_eval import run_eval
+from eval.run.config import load_config
+from eval.run.evaluate import run_eval
 
 from .conftest import PROCTHOR, procthor_available
 
@@ -85,7 +85,7 @@ def _run_until_first_record(out: Path, **popen):
     """``mvpnav eval`` of four episodes on one slot in a subprocess, returned (command, process)
     once its first record is written: the episodes finish seconds apart, so a signal sent now
     lands between two of them."""
-    command = [sys.executable, "-m", "eval.cli", "eval", "--out", str(out), "--batch-size", "1",
+    command = [sys.executable, "-m", "eval.run.cli", "eval", "--out", str(out), "--batch-size", "1",
                *QUICK, "run.episodes=4"]
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, **popen)
     records = out / "episodes.jsonl"
@@ -229,7 +229,7 @@ def test_a_reasoning_error_ends_only_its_episode(sequential, tmp_path, monkeypat
 
 
 def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
-    from eval.bench_eval import run
+    from eval.bench.eval import run
 
     cfg = load_config(None, ["run.num_scenes=1", "run.episodes=2", "protocol.max_steps=20",
                              "run.batch_size=2"])
@@ -246,7 +246,7 @@ def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
 
 
 def test_bench_eval_refuses_a_pass_whose_records_differ_from_the_first():
-    from eval.bench_eval import _same_records
+    from eval.bench.eval import _same_records
 
     first = [{"scene_id": "a", "episode_id": "0", "spl": 0.5},
              {"scene_id": "a", "episode_id": "1", "spl": 0.25}]
@@ -285,7 +285,7 @@ def test_a_failing_chat_server_falls_back_to_the_prior_and_the_record_says_so(tm
 
 
 def test_ablate_runs_each_switch_on_the_same_episodes_and_writes_the_table(tmp_path):
-    from eval.ablate import run_ablations
+    from eval.run.ablate import run_ablations
 
     cfg = load_config(None, ["run.num_scenes=1", "run.episodes=1", "protocol.max_steps=15",
                              "agent.trajectory_samples=0", f"run.out={tmp_path}"])
@@ -318,7 +318,7 @@ def test_ctrl_c_checkpoints_and_leaves_a_resumable_folder(tmp_path):
 def test_ctrl_c_is_a_flag_the_run_checks_between_steps():
     # a KeyboardInterrupt raised inside a garbage-collection callback is dropped; the run's
     # handler only sets a flag, which the scheduler checks between steps
-    from eval.scheduler import _CtrlC
+    from eval.run.scheduler import _CtrlC
 
     if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         pytest.skip("SIGINT is not Python's default here")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from eval.scenes.vocabulary import CATEGORIES, category_id
+from eval.world.scenes.vocabulary import CATEGORIES, category_id
 from perception import gssl as G
 from perception.gssl_json import SECTORS, gssl_json, parse_id, position_phrase
 from perception.instances import DetectionBoxes, detection_boxes
@@ -273,10 +273,10 @@ def _rendered_stage():
     with the renderer's instances as the detections (chair: the target; cabinet: an object)."""
     import jax.numpy as jnp
 
-    from eval.scenes import Room, Scene, SceneObject, Wall
-    from eval.scenes.vocabulary import FLOOR
-    from eval.sim.render import CameraConfig, render_batch
-    from eval.sim.scene_arrays import stack_scenes
+    from eval.world.scenes import Room, Scene, SceneObject, Wall
+    from eval.world.scenes.vocabulary import FLOOR
+    from eval.world.sim.render import CameraConfig, render_batch
+    from eval.world.sim.scene_arrays import stack_scenes
 
     room = Room(0, "office", np.array([[0, 0], [4, 0], [4, 3], [0, 3.0]]))
     walls = [Wall((0, 0), (4, 0)), Wall((4, 0), (4, 3)), Wall((4, 3), (0, 3)), Wall((0, 3), (0, 0))]

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import mvpnav_jax as mj
-from eval import reference_planner as ref
-from eval.planner_maps import random_entities
+from eval.bench import reference_planner as ref
+from eval.bench.planner_maps import random_entities
 
 P = mj.PlannerParams()
 

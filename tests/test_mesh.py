@@ -1,4 +1,4 @@
-"""Tests for eval.scenes.mesh: Scenes as labelled trimesh meshes and GLB files, and back."""
+"""Tests for eval.world.scenes.mesh: Scenes as labelled trimesh meshes and GLB files, and back."""
 
 import math
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from eval.scenes import Door, Room, Scene, SceneObject, Wall
-from eval.scenes.mesh import export_glb, node_category, scene_from_mesh, scene_to_mesh, triangulate
-from eval.scenes.vocabulary import DOOR, FLOOR, WALL, category_id
+from eval.world.scenes import Door, Room, Scene, SceneObject, Wall
+from eval.world.scenes.mesh import export_glb, node_category, scene_from_mesh, scene_to_mesh, triangulate
+from eval.world.scenes.vocabulary import DOOR, FLOOR, WALL, category_id
 
 from .conftest import PROCTHOR
 
@@ -39,14 +39,14 @@ def procthor_house(k: int) -> Scene:
     """ProcTHOR dev house ``k`` (skips the test without the data)."""
     if not (PROCTHOR / "asset-database.json").is_file():
         pytest.skip(f"ProcTHOR data not found under {PROCTHOR}")
-    from eval.scenes.procthor import load_procthor
+    from eval.world.scenes.procthor import load_procthor
 
     (scene,), _ = load_procthor(PROCTHOR / "dev" / f"house_{k}.json", PROCTHOR / "asset-database.json")
     return scene
 
 
 def procedural_house(seed: int) -> Scene:
-    from eval.scenes.procedural import generate_house
+    from eval.world.scenes.procedural import generate_house
 
     return generate_house(seed)
 

@@ -1,4 +1,4 @@
-"""eval.metrics: Habitat's ObjectNav metrics on hand-worked cases, batching, aggregation."""
+"""eval.world.metrics: Habitat's ObjectNav metrics on hand-worked cases, batching, aggregation."""
 
 import functools
 import math
@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval import episodes as E
-from eval import metrics as M
-from eval.scenes import Room, Scene, SceneObject
+from eval.world import episodes as E
+from eval.world import metrics as M
+from eval.world.scenes import Room, Scene, SceneObject
 from mvpnav_jax import GridSpec
 
 GRID = GridSpec((4, 5), 1.0, (10.0, 20.0))  # cell (i, j): x in [10 + j, 11 + j), y in [20 + i, ...)
@@ -154,7 +154,7 @@ def test_aggregate():
 
 
 def test_host_distance_to_goal_reads_the_same_cell_as_the_jax_one():
-    from eval.metrics import distance_to_goal, distance_to_goal_host
+    from eval.world.metrics import distance_to_goal, distance_to_goal_host
 
     grid = GridSpec((7, 9), 0.5, (-1.0, 2.0))
     field = np.arange(63, dtype=np.float32).reshape(7, 9)

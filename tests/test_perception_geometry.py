@@ -9,9 +9,9 @@ import pytest
 import torch
 from scipy import ndimage
 
-from eval.scenes.procedural import generate_house
-from eval.scenes.vocabulary import FLOOR
-from eval.sim import render_batch, stack_scenes
+from eval.world.scenes.procedural import generate_house
+from eval.world.scenes.vocabulary import FLOOR
+from eval.world.sim import render_batch, stack_scenes
 from perception.alignment import align_stage, mean_rotation, to_world, umeyama
 from perception.backproject import backproject, backproject_pixels
 from perception import free_space
@@ -52,7 +52,7 @@ def rotation_error(Ra, Rb) -> torch.Tensor:
 def scene_list():
     scenes = [generate_house(1)]
     if procthor_available():
-        from eval.scenes.procthor import load_procthor
+        from eval.world.scenes.procthor import load_procthor
 
         (house,), _ = load_procthor(PROCTHOR / "dev" / "house_0.json",
                                     PROCTHOR / "asset-database.json")

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from eval.gssl_scoring import entity_matches, seen_objects
-from eval.rendered_stages import render_stage, roomy_start, scan_and_walk
-from eval.scenes.procedural import generate_house
-from eval.scenes.vocabulary import CATEGORIES
-from eval.sim import stack_scenes
+from eval.world.gssl_scoring import entity_matches, seen_objects
+from eval.bench.rendered_stages import render_stage, roomy_start, scan_and_walk
+from eval.world.scenes.procedural import generate_house
+from eval.world.scenes.vocabulary import CATEGORIES
+from eval.world.sim import stack_scenes
 from perception import gssl as G
 from perception.backends.simulated import (SimulatedGeometry, SimulatedPerceptionConfig,
                                            SimulatedSegmentation)
@@ -33,7 +33,7 @@ MIN_PIXELS = 60  # an instance "seen" in a frame covers at least this many pixel
 def _scenes():
     scenes = [generate_house(1), generate_house(4)]
     if procthor_available():
-        from eval.scenes.procthor import load_procthor
+        from eval.world.scenes.procthor import load_procthor
 
         scenes += load_procthor(PROCTHOR / "dev" / "house_0.json", PROCTHOR / "asset-database.json")[0]
     return scenes

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from eval.scenes import Scene
-from eval.scenes._raster import polygon_mask
-from eval.scenes.procedural import front_direction, generate_house, generate_houses
-from eval.scenes.vocabulary import HM3D_GOALS
+from eval.world.scenes import Scene
+from eval.world.scenes._raster import polygon_mask
+from eval.world.scenes.procedural import front_direction, generate_house, generate_houses
+from eval.world.scenes.vocabulary import HM3D_GOALS
 
 # (short, long) side ranges per room type, metres between wall centre lines
 PLAUSIBLE_ROOMS = {

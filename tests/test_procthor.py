@@ -1,4 +1,4 @@
-"""Tests for eval.scenes.procthor: ProcTHOR houses as Scenes."""
+"""Tests for eval.world.scenes.procthor: ProcTHOR houses as Scenes."""
 
 import copy
 import dataclasses
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from eval.scenes import Scene
-from eval.scenes._raster import cell_centres, polygon_mask, segment_mask
-from eval.scenes.procthor import (
+from eval.world.scenes import Scene
+from eval.world.scenes._raster import cell_centres, polygon_mask, segment_mask
+from eval.world.scenes.procthor import (
     BadHouse,
     SceneFormatError,
     _euler_matrix,
@@ -23,7 +23,7 @@ from eval.scenes.procthor import (
     load_procthor,
     room_ids,
 )
-from eval.scenes.vocabulary import procthor_category
+from eval.world.scenes.vocabulary import procthor_category
 
 from .conftest import PROCTHOR
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from eval.scenes.vocabulary import category_id
+from eval.world.scenes.vocabulary import category_id
 from perception.gssl import MAIN, NODE, SUB
 from perception.reasoning import (ChatError, ChatReasoner, EntityView, GoalSpec, JudgeRequest,
                                   SimulatedJudge, StageQuery, make_reasoner)

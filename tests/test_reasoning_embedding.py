@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from eval.scenes.vocabulary import CATEGORIES, category_id
+from eval.world.scenes.vocabulary import CATEGORIES, category_id
 from perception.reasoning import EmbeddingReasoner, embedding_matrix, make_reasoner
 from perception.reasoning import embedding as E
 

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from eval.build_prior import build, main as build_main
-from eval.scenes.vocabulary import CATEGORIES, category_id
+from eval.run.build_prior import build, main as build_main
+from eval.world.scenes.vocabulary import CATEGORIES, category_id
 from perception.gssl import MAIN, NODE, SUB
 from perception.reasoning import (DIRECTIONS, EntityView, GoalSpec, JudgeRequest, PriorReasoner,
                                   SimulatedJudge, StageQuery, cooccurrence_matrix, load_prior,

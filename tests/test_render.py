@@ -1,4 +1,4 @@
-"""Tests for eval.sim.render: the first-person renderer against embree ray casting on the scene's
+"""Tests for eval.world.sim.render: the first-person renderer against embree ray casting on the scene's
 mesh, its camera conventions, hand-worked views, batching and compilation."""
 
 import math
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from eval.scenes import Room, Scene, SceneObject, Wall
-from eval.scenes.mesh import node_category, scene_to_mesh
-from eval.scenes.vocabulary import DOOR, FLOOR, VOID, WALL, category_id, palette
-from eval.sim.render import CameraConfig, camera_pose, render, render_batch
-from eval.sim.scene_arrays import stack_scenes
+from eval.world.scenes import Room, Scene, SceneObject, Wall
+from eval.world.scenes.mesh import node_category, scene_to_mesh
+from eval.world.scenes.vocabulary import DOOR, FLOOR, VOID, WALL, category_id, palette
+from eval.world.sim.render import CameraConfig, camera_pose, render, render_batch
+from eval.world.sim.scene_arrays import stack_scenes
 
 from .conftest import PROCTHOR
 from .test_mesh import two_rooms
@@ -33,11 +33,11 @@ def box_room() -> Scene:
 
 def load_houses(cell_size: float) -> list[Scene]:
     """Procedural and (when the data is there) ProcTHOR houses."""
-    from eval.scenes.procedural import generate_house
+    from eval.world.scenes.procedural import generate_house
 
     scenes = [generate_house(seed, cell_size=cell_size) for seed in (1, 2)]
     if (PROCTHOR / "asset-database.json").is_file():
-        from eval.scenes.procthor import load_procthor
+        from eval.world.scenes.procthor import load_procthor
 
         for k in (0, 13):
             (scene,), _ = load_procthor(PROCTHOR / "dev" / f"house_{k}.json",
@@ -283,7 +283,7 @@ def test_batches_equal_a_loop(houses, arrays):
 
 
 def test_compiles_once_for_new_poses_and_scenes(arrays):
-    from eval.sim.render import _render, _render_batch
+    from eval.world.sim.render import _render, _render_batch
 
     render(arrays, 0, [1.0, 1.5, 0.0], CAMERA)
     size = _render._cache_size()

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from eval.progress import Progress
-from eval.report import (PATH_COLOUR, ablation_table, plot_per_category, plot_trajectories,
+from eval.run.progress import Progress
+from eval.run.report import (PATH_COLOUR, ablation_table, plot_per_category, plot_trajectories,
                          plot_value_layers, results_table, summarize, trajectory_sample,
                          write_report, write_summary)
 
@@ -155,7 +155,7 @@ def test_trajectory_plot_draws_the_path_in_world_coordinates(tmp_path):
 
 
 def test_trajectory_plot_grid_of_scene_samples(tmp_path):
-    from eval.scenes.procedural import generate_house
+    from eval.world.scenes.procedural import generate_house
 
     scene = generate_house(1, num_rooms=3)
     free = np.argwhere(scene.navigable)

@@ -1,4 +1,4 @@
-"""Tests for eval.scene_catalog: the lazy, cached view of a ``--scenes SPEC``."""
+"""Tests for eval.world.scene_catalog: the lazy, cached view of a ``--scenes SPEC``."""
 
 import gzip
 import json
@@ -8,12 +8,12 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-import eval.scene_catalog as catalog_mod
-from eval.scene_catalog import RASTERS, SceneLoadError, default_cache_dir, open_catalog
-from eval.scene_sources import load_scenes
-from eval.scenes import Room, Scene, Wall
-from eval.scenes import procthor
-from eval.scenes.procthor import house_to_scene, load_asset_db, load_houses
+import eval.world.scene_catalog as catalog_mod
+from eval.world.scene_catalog import RASTERS, SceneLoadError, default_cache_dir, open_catalog
+from eval.world.scene_sources import load_scenes
+from eval.world.scenes import Room, Scene, Wall
+from eval.world.scenes import procthor
+from eval.world.scenes.procthor import house_to_scene, load_asset_db, load_houses
 
 from .conftest import PROCTHOR
 
@@ -91,7 +91,7 @@ def test_bad_procedural_spec(spec, match):
 
 
 def test_enumeration_converts_nothing(monkeypatch, tmp_path):
-    monkeypatch.setattr("eval.scenes.procedural.generate_house", _boom)
+    monkeypatch.setattr("eval.world.scenes.procedural.generate_house", _boom)
     monkeypatch.setattr(Scene, "build", classmethod(_boom))
     assert len(open_catalog("procedural:1000", cache_dir=tmp_path)) == 1000
     assert _cache_files(tmp_path) == []
@@ -135,7 +135,7 @@ def test_scene_json_folder_names_are_the_scenes_names(tmp_path):
 
 
 def test_mesh_names_match(tmp_path):
-    from eval.scenes.mesh import export_glb
+    from eval.world.scenes.mesh import export_glb
 
     export_glb(_tiny("t"), tmp_path / "two.m.glb")
     cat = open_catalog(str(tmp_path), cache_dir=None)

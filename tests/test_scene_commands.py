@@ -7,12 +7,12 @@ import cv2
 import numpy as np
 import pytest
 
-from eval.cli import main
-from eval.drawing import first_person_image, topdown_image
-from eval.protocol import PRESETS, protocol
-from eval.scene_sources import load_scenes
-from eval.scenes import Scene
-from eval.scenes.vocabulary import HM3D_GOALS, palette
+from eval.run.cli import main
+from eval.world.drawing import first_person_image, topdown_image
+from eval.world.protocol import PRESETS, protocol
+from eval.world.scene_sources import load_scenes
+from eval.world.scenes import Scene
+from eval.world.scenes.vocabulary import HM3D_GOALS, palette
 
 from .conftest import PROCTHOR, procthor_available
 

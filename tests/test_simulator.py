@@ -1,4 +1,4 @@
-"""eval.sim.simulator: action geometry, collisions without sliding, episode end, batching."""
+"""eval.world.sim.simulator: action geometry, collisions without sliding, episode end, batching."""
 
 import math
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval.scenes import Door, Room, Scene, SceneObject, Wall
-from eval.sim import SimConfig, is_navigable, reset, stack_scenes, step
+from eval.world.scenes import Door, Room, Scene, SceneObject, Wall
+from eval.world.sim import SimConfig, is_navigable, reset, stack_scenes, step
 from mvpnav_jax import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 
 

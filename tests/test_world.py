@@ -1,6 +1,6 @@
 """The world end to end: episodes, the batched simulator and the metrics agree with each other.
 
-An oracle geodesic follower (``eval.sim.follower``) must succeed on every sampled episode, its
+An oracle geodesic follower (``eval.world.sim.follower``) must succeed on every sampled episode, its
 path can never be shorter than the geodesic start distance (the metric's ``l`` is a lower bound),
 and its SPL is near 1 because the simulator's moves are the sampler's geometry.
 """
@@ -12,12 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval.episodes import goal_distance_field, sample_episodes
-from eval.metrics import aggregate, batch_metrics
-from eval.protocol import protocol
-from eval.scenes.procedural import generate_house
-from eval.sim import reset, stack_scenes, step
-from eval.sim.follower import follower_action
+from eval.world.episodes import goal_distance_field, sample_episodes
+from eval.world.metrics import aggregate, batch_metrics
+from eval.world.protocol import protocol
+from eval.world.scenes.procedural import generate_house
+from eval.world.sim import reset, stack_scenes, step
+from eval.world.sim.follower import follower_action
 
 from .conftest import PROCTHOR, procthor_available
 
@@ -25,7 +25,7 @@ from .conftest import PROCTHOR, procthor_available
 def _scenes():
     scenes = [generate_house(11), generate_house(12, num_rooms=8)]
     if procthor_available():
-        from eval.scenes.procthor import load_procthor
+        from eval.world.scenes.procthor import load_procthor
 
         scenes += load_procthor(PROCTHOR / "dev" / "house_5.json", PROCTHOR / "asset-database.json")[0]
     return scenes

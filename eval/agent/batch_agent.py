@@ -39,12 +39,12 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from eval.episodes import Episode, goal_distance_field
-from eval.metrics import distance_to_goal_host, metrics_from_distance
-from eval.scenes import Scene
-from eval.scenes.vocabulary import CATEGORIES, category_id
-from eval.sim import CameraConfig, ScenePool, SimState, render, reset, step
-from eval.sim.scene_pool import bucket
+from eval.world.episodes import Episode, goal_distance_field
+from eval.world.metrics import distance_to_goal_host, metrics_from_distance
+from eval.world.scenes import Scene
+from eval.world.scenes.vocabulary import CATEGORIES, category_id
+from eval.world.sim import CameraConfig, ScenePool, SimState, render, reset, step
+from eval.world.sim.scene_pool import bucket
 from mvpnav_jax import (MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView, batched,
                         resolve_strategy)
 from perception import gssl as G

@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from eval.protocol import Protocol
+from eval.world.protocol import Protocol
 from mvpnav_jax import PlannerParams
 
 __all__ = ["AgentSettings"]
@@ -12,7 +12,7 @@ __all__ = ["AgentSettings"]
 
 @dataclasses.dataclass(frozen=True)
 class AgentSettings:
-    """The MVP-Nav loop's settings (``eval.config`` builds them from a config's sections).
+    """The MVP-Nav loop's settings (``eval.run.config`` builds them from a config's sections).
 
     Attributes:
       protocol: the evaluation protocol (turn angle, step, step limit, camera height).

@@ -8,7 +8,7 @@ is given local weights: nothing is downloaded (``local_files_only=True``, or tor
 cache for LightGlue). ``BackendUnavailable`` names whatever is missing and how to get it.
 
 Pixel convention: intrinsics put pixel centres at integer coordinates (OpenCV, as
-``eval.sim.render`` does), so resizing an image by (sx, sy) maps u to (u + 0.5) sx - 0.5.
+``eval.world.sim.render`` does), so resizing an image by (sx, sy) maps u to (u + 0.5) sx - 0.5.
 Legend as in ``perception.types``; ``S`` frames given to a model (an episode's valid frames),
 ``H', W'`` a model's image size, ``n`` detections of one detector call.
 """
@@ -22,7 +22,7 @@ from typing import Callable, Sequence
 import torch
 import torch.nn.functional as F
 
-from eval.scenes.vocabulary import CATEGORIES, DOOR, FLOOR, category_id
+from eval.world.scenes.vocabulary import CATEGORIES, DOOR, FLOOR, category_id
 
 from ..types import FLOOR_GROUP, OBJECT, TARGET, Detections, GeometryPrediction, StageFrames
 

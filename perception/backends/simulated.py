@@ -45,7 +45,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from eval.scenes.vocabulary import CATEGORIES, FLOOR, category_id
+from eval.world.scenes.vocabulary import CATEGORIES, FLOOR, category_id
 
 from ..morphology import window_max, window_min
 from ..types import FLOOR_GROUP, OBJECT, TARGET, Detections, GeometryPrediction, StageFrames
@@ -184,7 +184,7 @@ class RenderedStage:
 
     @classmethod
     def from_observations(cls, observations, episode_seed, stage_index) -> "RenderedStage":
-        """Convert ``eval.sim.render`` observations (JAX or numpy arrays, shared through DLPack).
+        """Convert ``eval.world.sim.render`` observations (JAX or numpy arrays, shared through DLPack).
 
         Args:
           observations: one ``Observation`` of ``[B, T, ...]`` arrays, or a sequence of T

@@ -44,7 +44,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from eval.scenes.vocabulary import CATEGORIES
+from eval.world.scenes.vocabulary import CATEGORIES
 
 from ..gssl_json import parse_id
 from .prior import PriorReasoner

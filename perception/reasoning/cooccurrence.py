@@ -10,7 +10,7 @@ with ``n[a, b]`` the rooms holding both, ``n[b]`` those holding ``b`` and ``R`` 
 category never seen gives its column the base rates. The diagonal is 1 and the structure
 categories (void, floor, wall, door) have zero rows and columns.
 
-The shipped prior (``data/cooccurrence_procedural.json``, written by ``python -m eval.build_prior``)
+The shipped prior (``data/cooccurrence_procedural.json``, written by ``python -m eval.run.build_prior``)
 comes from procedural houses with seeds from 1_000_000_000 on. Evaluation uses procedural seeds
 0..999_999 and ProcTHOR houses, so the prior never sees an evaluation scene. The file keys the
 matrix by category name, so it survives a reordering of the vocabulary; loading maps it by name.
@@ -26,7 +26,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from eval.scenes.vocabulary import CATEGORIES, STRUCTURE
+from eval.world.scenes.vocabulary import CATEGORIES, STRUCTURE
 
 __all__ = ["PRIOR_PATH", "cooccurrence_matrix", "prior_json", "load_prior"]
 
@@ -114,7 +114,7 @@ def load_prior(path: str | Path | None = None, names: Sequence[str] = CATEGORIES
     if missing or extra:
         raise ValueError(f"{path}: categories differ from the vocabulary; missing "
                          f"{missing or 'none'}, extra {extra or 'none'} (rebuild it with "
-                         f"`python -m eval.build_prior`)")
+                         f"`python -m eval.run.build_prior`)")
     order = np.array([stored.index(n) for n in names])
     metadata = {k: v for k, v in data.items() if k not in ("categories", "matrix")}
     return table[np.ix_(order, order)], {**metadata, "path": str(path)}

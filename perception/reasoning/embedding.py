@@ -26,7 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
-from eval.scenes.vocabulary import CATEGORIES, STRUCTURE
+from eval.world.scenes.vocabulary import CATEGORIES, STRUCTURE
 
 from .prior import PriorReasoner
 

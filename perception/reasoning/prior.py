@@ -31,7 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
-from eval.scenes.vocabulary import CATEGORIES, STRUCTURE, category_id
+from eval.world.scenes.vocabulary import CATEGORIES, STRUCTURE, category_id
 
 from ..gssl import MAIN
 from .judge import SimulatedJudge
@@ -107,7 +107,7 @@ class PriorReasoner:
         """
         if goal not in CATEGORIES or goal in STRUCTURE:
             raise ValueError(f"unknown goal {goal!r}; goals are object categories of "
-                             f"eval.scenes.vocabulary.CATEGORIES, e.g. chair, bed, toilet")
+                             f"eval.world.scenes.vocabulary.CATEGORIES, e.g. chair, bed, toilet")
         main = category_id(goal)
         row = self.matrix[main].astype(np.float64)
         row[[category_id(s) for s in STRUCTURE] + [main]] = -1.0

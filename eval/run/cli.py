@@ -1,0 +1,262 @@
+"""The ``mvpnav`` command line."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_PROCTHOR = REPO.parent / "shared" / "scenes" / "procthor"
+DEFAULT_ASSET_DB = DEFAULT_PROCTHOR / "asset-database.json"
+
+
+def bench_scale_sources() -> tuple[str, ...]:
+    from eval.bench.scale import DEFAULT_SOURCES
+
+    return DEFAULT_SOURCES
+
+
+def _scene_source_args(p: argparse.ArgumentParser, default: str | None = "procedural") -> None:
+    kw = {"default": default} if default is not None else {}
+    p.add_argument("--scenes" if default is not None else "scenes", **kw,
+                   help="procedural[:N], a ProcTHOR file or folder, *.scene.json or .glb files")
+    p.add_argument("--asset-db", type=Path,
+                   default=DEFAULT_ASSET_DB if DEFAULT_ASSET_DB.exists() else None,
+                   help="ProcTHOR asset database (default: %(default)s)")
+
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    """The options of an evaluation run: a config, its run keys as flags, key=value overrides."""
+    p.add_argument("--config", type=Path, default=None,
+                   help="YAML config (default: the built-in defaults, configs/default.yaml)")
+    p.add_argument("--scenes", help="procedural[:N] (default) or a ProcTHOR file or folder")
+    p.add_argument("--asset-db", type=Path, help="ProcTHOR asset database (default: "
+                   f"{DEFAULT_ASSET_DB} for ProcTHOR scenes)")
+    p.add_argument("--episodes", type=int, help="episodes in all")
+    p.add_argument("--episodes-file", type=Path,
+                   help="run the episodes of a Habitat ObjectNav json.gz (or a folder of them) "
+                        "instead of sampling --episodes")
+    p.add_argument("--seed", type=int, help="the run's seed (episodes and noise)")
+    p.add_argument("--batch-size", type=int, help="episode slots simulated at once")
+    p.add_argument("--out", type=Path, help="output folder")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="config overrides, e.g. planner.replan_radius=2.5 agent.llm_rating=false")
+
+
+def _load_run_config(args: argparse.Namespace):
+    """The config: the file, then the flags (as run.* keys), then the key=value overrides."""
+    from eval.run.config import load_config
+
+    if getattr(args, "episodes_file", None) is not None and args.episodes is not None:
+        raise ValueError("give --episodes or --episodes-file, not both")
+    flags = {"scenes": args.scenes, "episodes": args.episodes, "seed": args.seed,
+             "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db,
+             "episodes_file": getattr(args, "episodes_file", None)}
+    overrides = [f"run.{k}={v}" for k, v in flags.items() if v is not None]
+    cfg = load_config(args.config, overrides + list(args.overrides))
+    if cfg.run.scenes.split(":")[0] != "procedural" and cfg.run.asset_db is None \
+            and DEFAULT_ASSET_DB.exists():
+        from eval.run.config import apply_overrides
+
+        cfg = apply_overrides(cfg, [f"run.asset_db={DEFAULT_ASSET_DB}"])
+    return cfg
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mvpnav", description="MVP-Nav planning and evaluation")
+    sub = parser.add_subparsers(dest="command", required=True)
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench_sub = bench.add_subparsers(dest="target", required=True)
+    k = bench_sub.add_parser("kernels", help="planning kernels against scikit-fmm, scipy and the reference loop")
+    k.add_argument("--procthor", type=Path, default=DEFAULT_PROCTHOR,
+                   help="folder with asset-database.json and dev/ (default: %(default)s)")
+    k.add_argument("--maps", type=int, default=4, help="number of house maps")
+    k.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported")
+    k.add_argument("--batch-sizes", default="1,16,64", help="comma-separated batch sizes")
+    k.add_argument("--replan-interval", type=int, default=10,
+                   help="steps per stage used to amortise plan_stage (the paper's stages end after <= 30 steps)")
+    k.add_argument("--reference-samples", type=int, default=8,
+                   help="episodes of each batch the sequential reference loop is timed on")
+    k.add_argument("--out", type=Path, default=Path("bench-results/kernels.json"))
+    for target, about, sizes, repeats in (
+            ("sim", "rendered frames and simulator steps per second", "1,16,64", 5),
+            ("perception", "one perception stage per episode; GSSL precision and recall", "1,8,16", 3)):
+        b = bench_sub.add_parser(target, help=about)
+        _scene_source_args(b)
+        b.add_argument("--num-scenes", type=int, default=4, help="houses (procedural)")
+        b.add_argument("--batch-sizes", default=sizes, help="comma-separated batch sizes")
+        b.add_argument("--repeats", type=int, default=repeats, help="repeats; medians are reported")
+        b.add_argument("--out", type=Path, default=Path(f"bench-results/{target}.json"))
+
+    ev = sub.add_parser("eval", help="evaluate MVP-Nav on ObjectNav episodes")
+    _run_args(ev)
+    ev.add_argument("--resume", action="store_true",
+                    help="continue the run in --out after a crash, a kill or Ctrl-C")
+    ab = sub.add_parser("ablate", help="the paper's ablations on the same episodes, as its table")
+    _run_args(ab)
+    ab.add_argument("--ablations", type=Path, default=None,
+                    help="YAML of named override lists (default: configs/ablations.yaml)")
+    ab.add_argument("--only", default=None, help="comma-separated ablation names to run")
+    ab.add_argument("--resume", action="store_true", help="continue each ablation's run")
+    sc = bench_sub.add_parser("scale", help="time to first episode, episodes per hour and "
+                              "peak memory on 10 to 1,000 houses")
+    sc.add_argument("--sources", default=",".join(bench_scale_sources()),
+                    help="comma-separated --scenes specs; procthor-dev: the ProcTHOR dev "
+                         "houses (default: %(default)s)")
+    sc.add_argument("--episodes", type=int, default=48, help="episodes per source")
+    sc.add_argument("--batch-size", type=int, default=8)
+    sc.add_argument("--seed", type=int, default=0)
+    sc.add_argument("--procthor", type=Path, default=DEFAULT_PROCTHOR)
+    sc.add_argument("--out", type=Path, default=Path("bench-results/scale"))
+    sc.add_argument("--passes", type=int, default=2,
+                    help="runs per source: 1 (cold scene cache) or 2 (then warm)")
+    sc.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    b = bench_sub.add_parser("eval", help="episodes per hour: the batched agent against the "
+                             "sequential reference loop")
+    _run_args(b)
+    b.add_argument("--reference-episodes", type=int, default=4,
+                   help="episodes the sequential reference loop runs")
+    b.add_argument("--repeats", type=int, default=1,
+                   help="warm and reference passes, alternating; medians are reported")
+
+    episodes = sub.add_parser("episodes", help="fixed episode sets")
+    episodes_sub = episodes.add_subparsers(dest="action", required=True)
+    g = episodes_sub.add_parser("generate", help="sample a run's episodes into a Habitat "
+                                "ObjectNav json.gz (mvpnav eval --episodes-file runs them)")
+    _run_args(g)
+    g.set_defaults(out=None)
+
+    scenes = sub.add_parser("scenes", help="look at, generate and convert houses")
+    scenes_sub = scenes.add_subparsers(dest="action", required=True)
+    show = scenes_sub.add_parser("show", help="draw a house from above and a first-person view")
+    _scene_source_args(show)
+    show.add_argument("--scene", default="0", help="scene name or index (default: the first)")
+    show.add_argument("--episodes", type=int, default=8, help="episodes drawn on the map")
+    show.add_argument("--seed", type=int, default=0)
+    show.add_argument("--out", type=Path, default=Path("scene-views"))
+    gen = scenes_sub.add_parser("generate", help="write procedural houses as Scenes (and GLBs)")
+    gen.add_argument("--n", type=int, default=10, help="number of houses")
+    gen.add_argument("--seed", type=int, default=0, help="seed of the first house")
+    gen.add_argument("--out", type=Path, required=True)
+    gen.add_argument("--glb", action="store_true", help="also write each house as a labelled GLB")
+    conv = scenes_sub.add_parser("convert", help="convert houses to Scenes (and GLBs)")
+    _scene_source_args(conv, default=None)
+    conv.add_argument("--out", type=Path, required=True)
+    conv.add_argument("--glb", action="store_true", help="also write each house as a labelled GLB")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run a command; a bad input (file, key or value) prints its message and returns 2."""
+    parser = _parser()
+    # key=value overrides may also follow options (``--resume key=value``)
+    args, extra = parser.parse_known_args(argv)
+    loose = [e for e in extra if e.startswith("-") or "=" not in e]
+    if loose or (extra and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(loose or extra)}")
+    if extra:
+        args.overrides = list(args.overrides) + extra
+    from eval.run.scheduler import ResumeError
+
+    try:
+        return _run(args)
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError, ResumeError) as err:
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"mvpnav: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mvpnav: interrupted; the finished episodes are saved, continue with --resume",
+              file=sys.stderr)
+        return 130
+
+
+CACHE_ENV = "MVPNAV_JAX_CACHE"
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where the agent's commands keep XLA's compiled kernels: ``$MVPNAV_JAX_CACHE`` (empty: no
+    cache), else ``$XDG_CACHE_HOME/mvpnav-jax/xla`` (``~/.cache`` by default)."""
+    if CACHE_ENV in os.environ:
+        return Path(os.environ[CACHE_ENV]) if os.environ[CACHE_ENV] else None
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "mvpnav-jax" / "xla"
+
+
+def _enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache: a run compiles a few dozen kernels (a stage solver
+    per crop shape, the step, the renderer), 20 s of a 24-episode run on this CPU; the next run
+    loads them."""
+    import jax
+
+    path = compilation_cache_dir()
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.command in ("eval", "ablate") or (args.command == "bench" and args.target == "eval"):
+        from mvpnav_jax import configure_host_devices
+
+        try:  # the agent's per-episode kernels then use every core
+            configure_host_devices()
+        except RuntimeError:  # called in a process that already uses JAX: its devices stay
+            pass
+        _enable_compilation_cache()
+        cfg = _load_run_config(args)
+        if args.command == "eval":
+            from eval.run.evaluate import print_results, run_eval
+
+            summary = run_eval(cfg, resume=args.resume)
+            print_results(summary, cfg.run.out)
+        elif args.command == "ablate":
+            from eval.run.ablate import run_ablations
+
+            only = args.only.split(",") if args.only else None
+            print(run_ablations(cfg, args.ablations, only, resume=args.resume))
+        else:
+            from eval.bench.eval import run as bench_eval
+
+            bench_eval(cfg, args.reference_episodes, repeats=args.repeats)
+    elif args.command == "bench" and args.target == "scale":
+        from eval.bench import scale as bench_scale
+
+        bench_scale.run(args.sources.split(","), args.episodes, args.batch_size, args.seed,
+                        args.out, args.procthor, list(args.overrides), args.passes)
+    elif args.command == "bench" and args.target == "kernels":
+        from mvpnav_jax import configure_host_devices
+
+        configure_host_devices()
+        from eval.bench import kernels as bench_kernels
+
+        sizes = tuple(int(b) for b in args.batch_sizes.split(","))
+        bench_kernels.run(args.procthor, args.out, args.maps, args.repeats, sizes,
+                          args.replan_interval, args.reference_samples)
+    elif args.command == "bench":
+        run = importlib.import_module(f"eval.bench.{args.target}").run
+        sizes = tuple(int(b) for b in args.batch_sizes.split(","))
+        run(args.scenes, args.asset_db, args.num_scenes, sizes, args.repeats, args.out)
+    elif args.command == "episodes":
+        from eval.run.episode_commands import generate
+
+        if args.out is None:
+            raise ValueError("mvpnav episodes generate needs --out FILE.json.gz")
+        out = args.out
+        args.out = None
+        generate(_load_run_config(args), out)
+    elif args.command == "scenes":
+        from eval.run import scene_commands as sc
+
+        if args.action == "show":
+            sc.show(args.scenes, args.asset_db, args.scene, args.episodes, args.seed, args.out)
+        elif args.action == "generate":
+            sc.generate(args.n, args.seed, args.out, args.glb)
+        else:
+            sc.convert(args.scenes, args.asset_db, args.out, args.glb)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,211 @@
+"""``mvpnav eval``: a config in, a folder of results out (episodes.jsonl, summary.json, report.md,
+plots), resumable.
+
+The run: open the scenes as a catalog (names only; a house is converted when its first episode
+is due, ``eval.run.episode_feed``), plan each house's episodes (sampled, spread over the houses, or a
+fixed episode file), build the perception and reasoning backends and the ``BatchAgent``, and let
+the ``Scheduler`` run every episode not finished yet, house by house. A malformed house, or one
+where no episode can be sampled, is recorded as an error. Each record says which backends stood
+in for which foundation models.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from eval.agent import AgentSettings, BatchAgent
+from eval.run.config import (EvalConfig, backend_specs, config_to_dict, planner_params, protocol_of)
+from eval.run.episode_feed import EpisodeFeed, HousePlan, plan_from_file, plan_sampled
+from eval.world.episodes import goal_set
+from eval.world.habitat_io import read_episodes
+from eval.run.progress import Progress
+from eval.run.report import (plot_per_category, plot_trajectories, plot_value_layers, results_table,
+                         summarize, trajectory_sample, write_report, write_summary)
+from eval.world.scene_catalog import open_catalog
+from eval.run.scheduler import RunFiles, Scheduler
+
+__all__ = ["settings_from_config", "make_reasoner_from_config", "plan_run", "run_eval"]
+
+
+def settings_from_config(cfg: EvalConfig) -> AgentSettings:
+    """The agent's settings from a config's protocol, planner, perception and agent sections."""
+    a, p = cfg.agent, cfg.perception
+    fields = {f.name for f in dataclasses.fields(AgentSettings)}
+    agent = {k: v for k, v in dataclasses.asdict(a).items() if k in fields}
+    return AgentSettings(protocol=protocol_of(cfg), params=planner_params(cfg),
+                         gssl_capacity=p.gssl_capacity, occupancy_stride=p.occupancy_stride,
+                         min_baseline=p.min_baseline, iou_threshold=p.iou_threshold,
+                         map_range=p.map_range, free_space=p.free_space, **agent)
+
+
+def make_reasoner_from_config(cfg: EvalConfig):
+    """The reasoning backend: "uniform" when ``agent.llm_rating`` is off (the paper's ablation),
+    else ``reasoning.backend``; judge mode simulated at ``reasoning.judge_accuracy``."""
+    from perception.reasoning import SimulatedJudge, cooccurrence_reasoner, make_reasoner
+
+    r = cfg.reasoning
+    judge = SimulatedJudge(accuracy=1.0 if cfg.perception.oracle else r.judge_accuracy,
+                           seed=cfg.run.seed)
+    name = r.backend if cfg.agent.llm_rating else "uniform"
+    if name == "chat":  # the prior answers (and judges, without images) when the server fails
+        return make_reasoner("chat", fallback=cooccurrence_reasoner(judge=judge),
+                             **dataclasses.asdict(r.chat))
+    return make_reasoner(name, judge=judge)
+
+
+def plan_run(catalog, cfg: EvalConfig) -> tuple[list[HousePlan], list[dict]]:
+    """What each house of ``catalog`` runs: ``run.episodes`` sampled episodes spread over the
+    houses (``plan_sampled``), or the episodes of ``run.episodes_file``; and an error record for
+    each file episode whose house is not in the catalog."""
+    if cfg.run.episodes_file is None:
+        return plan_sampled(catalog.names(), cfg.run.episodes), []
+    episodes = read_episodes(cfg.run.episodes_file)
+    return plan_from_file(catalog.names(), episodes)
+
+
+def _fingerprint(cfg: EvalConfig, keys) -> str:
+    """What fixes a run's results: the config less where it is written and its batch size (an
+    episode's result does not depend on it), and the episode list."""
+    d = config_to_dict(cfg)
+    for key in ("out", "batch_size", "checkpoint_every", "prefetch"):
+        d["run"].pop(key, None)
+    return json.dumps({"config": d, "jobs": list(keys)}, sort_keys=True)
+
+
+def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
+             stream=sys.stderr) -> dict:
+    """Run (or resume) the evaluation ``cfg`` describes; returns the summary.
+
+    Raises:
+      eval.run.scheduler.ResumeError: ``resume`` on a folder of another run.
+      FileExistsError: the folder holds results and ``resume`` is off.
+    """
+    from perception.backends import make_backends
+
+    out = Path(cfg.run.out)
+    if not resume and (out / "episodes.jsonl").exists():
+        raise FileExistsError(f"{out} already holds a run (episodes.jsonl); pass --resume to "
+                              "continue it or choose another --out")
+    run = cfg.run
+    started = time.perf_counter()
+    catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
+                           seed=run.seed)
+    plans, errors = plan_run(catalog, cfg)
+    if not plans:
+        raise ValueError(f"no episode to run from --scenes {run.scenes!r}"
+                         + "".join(f"; {e['error']}" for e in errors[:3]))
+    geometry, segmentation = make_backends(backend_specs(cfg))
+    reasoner = make_reasoner_from_config(cfg)
+    settings = settings_from_config(cfg)
+    agent = BatchAgent(settings, geometry, segmentation, reasoner, run.batch_size)
+    feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg),
+                       prefetch=run.prefetch)
+    files = RunFiles(out, _fingerprint(cfg, feed.keys + [f"{e['scene_id']}/{e['episode_id']}"
+                                                         for e in errors]))
+    sample = feed.keys[:cfg.agent.trajectory_samples]
+    scheduler = Scheduler(agent, feed, files, checkpoint_every=run.checkpoint_every,
+                          sample=sample)
+    kept = scheduler.restore() if resume else []
+    have = {(r["scene_id"], r["episode_id"]) for r in kept}
+    for e in errors:
+        if (e["scene_id"], e["episode_id"]) not in have:
+            files.append(e)
+    bar = Progress(len(feed.keys), stream=stream, already_done=int(scheduler.finished.sum()))
+    first = []
+
+    def on_record(record):
+        if not first:
+            first.append(time.perf_counter() - started)
+        if progress:
+            bar.update(record)
+
+    scheduler.on_record = on_record
+    try:
+        scheduler.run()
+    finally:
+        if progress:
+            bar.close()
+        files.close()
+    wall = time.perf_counter() - started
+    notes = {"geometry": geometry.description, "segmentation": segmentation.description,
+             "reasoning": getattr(reasoner, "description", reasoner.name),
+             "map": "each episode's map spans its scene's raster grid (the house's bounding box, "
+                    "not its contents)"}
+    summary = summarize(files.read_records(), protocol_of(cfg).as_dict(), config_to_dict(cfg),
+                        notes)
+    ran = int(scheduler.finished.sum()) - len(kept)
+    summary["run"] = {
+        "wall_s": wall, "episodes_run": ran, "episodes_kept": len(kept),
+        "episodes_per_hour": 3600.0 * ran / wall if wall > 0 else None,
+        "first_record_s": first[0] if first else None,
+        "first_step_unix": scheduler.first_step,
+        "houses": len(catalog), "houses_loaded": agent.pool.loads,
+        "scene_cache": {"hits": catalog.cache_hits, "misses": catalog.cache_misses},
+        "pool": {"slots": agent.pool.capacity, "shapes": [list(x) for x in agent.pool.shapes]},
+        "compilations": {"step per pool shape": dict(agent.traces),
+                         "stage solver crop shapes": sorted("x".join(map(str, k))
+                                                            for k in agent.planner._stages)},
+    }
+    write_summary(out, summary)
+    write_report(out, summary, _plots(files, summary, catalog, sample, cfg))
+    return summary
+
+
+def _plots(files: RunFiles, summary: dict, catalog, sample, cfg: EvalConfig) -> dict:
+    """The report's figures from the kept samples (their houses loaded again: from the disk
+    cache, usually)."""
+    out = files.out
+    plots_dir = out / "plots"
+    plots_dir.mkdir(exist_ok=True)
+    plots = {"SR and SPL per category": plot_per_category(plots_dir / "per_category.png", summary)}
+    records = {f"{r['scene_id']}/{r['episode_id']}": r for r in files.read_records()}
+    panels, layers = [], []
+    radius = protocol_of(cfg).view_point_radius
+    for key in sample:
+        path = files.sample_path(key)
+        r = records.get(key)
+        if not path.exists() or r is None:
+            continue
+        data = np.load(path)
+        scene = catalog.load(catalog.index(r["scene_id"]))
+        verdict = "success" if r.get("success") else "failure"
+        title = f"{r['object_category']}: {verdict}, SPL {r.get('spl', 0):.2f}"
+        goals = goal_set(scene, r["object_category"], radius).view_points
+        panels.append(trajectory_sample(scene, data["trajectory"], goals, title))
+        if len(layers) < cfg.agent.value_map_snapshots and "snapshot_total" in data:
+            snap = {k[len("snapshot_"):]: data[k] for k in data.files if k.startswith("snapshot_")}
+            snap["title"] = str(snap["title"])
+            snap["cell_size"] = float(snap["cell_size"])
+            layers.append(snap)
+    if panels:
+        plots["Trajectories"] = plot_trajectories(plots_dir / "trajectories.png", panels)
+    for n, snap in enumerate(layers):
+        plots[f"Value map ({snap['title']})"] = plot_value_layers(
+            plots_dir / f"value_map_{n}.png", snap)
+    return {name: str(Path(p).relative_to(out)) for name, p in plots.items()}
+
+
+def print_results(summary: dict, out: str | Path, stream=sys.stdout) -> None:
+    """The headline table, then how long the run took and where its report is."""
+    print(results_table(summary), file=stream)
+    print(run_footer(summary, out), file=stream)
+
+
+def run_footer(summary: dict, out: str | Path) -> str:
+    """``100 episodes in 5 min 50 s (1029 episodes per hour); report: runs/x/report.md``; a
+    resumed run also says how many records it kept."""
+    run = summary["run"]
+    minutes, seconds = divmod(round(run["wall_s"]), 60)
+    took = f"{minutes} min {seconds} s" if minutes else f"{seconds} s"
+    rate = run["episodes_per_hour"]
+    line = f"{run['episodes_run']} episodes in {took}"
+    if rate:
+        line += f" ({rate:.0f} episodes per hour)"
+    if run.get("episodes_kept"):
+        line += f", {run['episodes_kept']} kept from before"
+    return f"{line}; report: {Path(out) / 'report.md'}"

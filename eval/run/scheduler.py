@@ -1,0 +1,270 @@
+"""The episode scheduler: continuous batching over the agent's slots, records as they finish,
+checkpoints and resume.
+
+Every busy slot takes one action per ``BatchAgent.step``; when an episode ends its record is
+appended to ``episodes.jsonl`` (flushed and synced at once) and the next episode takes the slot,
+so no slot waits for the batch's longest episode. Every episode's random streams derive from its
+own seed, so its result does not depend on the batch size or its neighbours.
+
+Resume: ``episodes.jsonl`` holds the finished episodes; the scheduler's state (which of the run's
+jobs are finished, and the run's fingerprint) is checkpointed with orbax-checkpoint every
+``checkpoint_every`` episodes and on Ctrl-C. A resumed run rereads both, drops a torn last line
+(a kill mid-write), skips every finished job and reruns the others from their start: an episode
+in flight at the kill is run again whole, which gives the result an uninterrupted run gives.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import threading
+import time
+import zlib
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from eval.agent import BatchAgent, EpisodeOutcome
+
+__all__ = ["episode_seed", "RunFiles", "Scheduler", "ResumeError"]
+
+
+class ResumeError(RuntimeError):
+    """The folder cannot be resumed as this run (another run's, or unreadable)."""
+
+
+def episode_seed(run_seed: int, key: str) -> int:
+    """A stable 31-bit seed of an episode from the run's seed and its key."""
+    return zlib.crc32(f"{run_seed}:{key}".encode()) & 0x7FFFFFFF
+
+
+class RunFiles:
+    """A run's folder: ``episodes.jsonl``, ``checkpoints/`` and ``samples/``.
+
+    Args:
+      out: the folder (created).
+      fingerprint: a string naming the run (config and job list); a resumed folder must match.
+    """
+
+    def __init__(self, out: str | Path, fingerprint: str):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.records_path = self.out / "episodes.jsonl"
+        self.samples = self.out / "samples"
+        self.fingerprint = hashlib.sha256(fingerprint.encode()).hexdigest()[:16]
+        self._manager = None
+
+    # ------------------------------------------------------------------ records
+
+    def read_records(self) -> list[dict]:
+        """The complete records on disk; a torn last line (a kill mid-write) is cut off."""
+        if not self.records_path.exists():
+            return []
+        data = self.records_path.read_bytes()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            with open(self.records_path, "r+b") as f:
+                f.truncate(end)
+        records = []
+        for n, line in enumerate(data[:end].splitlines(), 1):
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise ResumeError(f"{self.records_path}:{n}: not a JSON record ({e})") from e
+        return records
+
+    def append(self, record: dict) -> None:
+        """Append one record and make it durable."""
+        with open(self.records_path, "a") as f:
+            f.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def save_sample(self, outcome: EpisodeOutcome) -> None:
+        """The episode's path (and value layers, when kept) for the report's figures."""
+        self.samples.mkdir(exist_ok=True)
+        arrays = {"trajectory": outcome.trajectory}
+        for k, v in (outcome.snapshot or {}).items():
+            arrays[f"snapshot_{k}"] = np.asarray(v)
+        np.savez_compressed(self.sample_path(outcome.job.key), **arrays)
+
+    def sample_path(self, key: str) -> Path:
+        """Where the sample of episode ``key`` goes."""
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in key)
+        return self.samples / f"{safe}.npz"
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def _checkpoints(self):
+        import orbax.checkpoint as ocp
+
+        if self._manager is None:
+            self._manager = ocp.CheckpointManager(
+                (self.out / "checkpoints").absolute(),
+                options=ocp.CheckpointManagerOptions(max_to_keep=2,
+                                                     enable_async_checkpointing=False))
+        return self._manager
+
+    def save_state(self, finished: np.ndarray, written: int) -> None:
+        """Checkpoint the scheduler: bool[J] finished jobs, records written."""
+        import orbax.checkpoint as ocp
+
+        state = {"finished": finished.astype(np.int8), "written": np.int64(written),
+                 "fingerprint": np.frombuffer(self.fingerprint.encode(), np.uint8).copy()}
+        manager = self._checkpoints()
+        if manager.latest_step() == written:  # nothing finished since
+            return
+        manager.save(written, args=ocp.args.StandardSave(state), force=True)
+        manager.wait_until_finished()
+
+    def load_state(self) -> dict | None:
+        """The latest checkpoint ({finished, written}), or None; a foreign one raises."""
+        import orbax.checkpoint as ocp
+
+        manager = self._checkpoints()
+        step = manager.latest_step()
+        if step is None:
+            return None
+        state = manager.restore(step, args=ocp.args.StandardRestore())
+        fingerprint = bytes(np.asarray(state["fingerprint"], np.uint8)).decode()
+        if fingerprint != self.fingerprint:
+            raise ResumeError(f"{self.out} holds another run (fingerprint {fingerprint}, this run "
+                              f"{self.fingerprint}): a different config or episode list")
+        return {"finished": np.asarray(state["finished"]).astype(bool),
+                "written": int(state["written"])}
+
+    def close(self) -> None:
+        if self._manager is not None:
+            self._manager.close()
+
+
+def _plain(value):
+    """JSON for numpy scalars."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+class Scheduler:
+    """Runs the jobs of ``feed`` on ``agent``'s slots, writing to ``files``.
+
+    Args:
+      agent: the batched agent.
+      feed: the run's jobs, house by house (``eval.run.episode_feed.EpisodeFeed``): ``keys`` lists
+        every planned episode, ``next()`` hands out the next job (None when none is left),
+        ``take_errors()`` the error records it found, ``done`` the keys it skips.
+      files: the run's folder.
+      checkpoint_every: finished episodes between checkpoints.
+      sample: keys of the episodes whose path (and first value map) are kept for the report.
+      on_record: called with each new record (the progress bar).
+    """
+
+    def __init__(self, agent: BatchAgent, feed, files: RunFiles, *,
+                 checkpoint_every: int = 10, sample: Sequence[str] = (),
+                 on_record: Callable[[dict], None] | None = None):
+        self.agent, self.feed, self.files = agent, feed, files
+        self.checkpoint_every = checkpoint_every
+        self.sample = set(sample)
+        self.on_record = on_record or (lambda record: None)
+        self._index = {key: k for k, key in enumerate(feed.keys)}
+        self.finished = np.zeros(len(feed.keys), bool)
+        self.written = 0
+        self.first_step: float | None = None  # time.time() when the first step returned
+
+    def restore(self) -> list[dict]:
+        """Pick up the folder's finished episodes (for ``--resume``); returns their records.
+        The feed then skips them, and the houses whose scene-level error is on disk."""
+        state = self.files.load_state()
+        records = self.files.read_records()
+        kept = []
+        for r in records:
+            if r["episode_id"] == "-":  # a house that yielded no episode
+                self.feed.recorded.add(r["scene_id"])
+                kept.append(r)
+                continue
+            k = self._index.get(f"{r['scene_id']}/{r['episode_id']}")
+            if k is None:
+                raise ResumeError(f"{self.files.records_path}: episode {r['scene_id']}/"
+                                  f"{r['episode_id']} is not one of this run's")
+            if not self.finished[k]:
+                self.finished[k] = True
+                kept.append(r)
+        if state is not None and len(state["finished"]) == len(self.finished):
+            # a checkpoint can only trail the records (they are written first)
+            missing = state["finished"] & ~self.finished
+            if missing.any():
+                raise ResumeError(f"{self.files.records_path} lacks {int(missing.sum())} "
+                                  "episodes its checkpoint has finished")
+        self.feed.done |= {key for key, k in self._index.items() if self.finished[k]}
+        self.written = len(kept)
+        return kept
+
+    def run(self) -> None:
+        """Run every unfinished job. Ctrl-C checkpoints and re-raises, leaving a resumable
+        folder."""
+        interrupted = _CtrlC()
+        try:
+            while True:
+                interrupted.check()
+                for slot in self.agent.free_slots():
+                    job = self.feed.next()
+                    if job is None:
+                        break
+                    self.agent.start(slot, job, snapshot=job.key in self.sample)
+                self._write_all(self.feed.take_errors())
+                if not self.agent.busy and self.feed.exhausted:
+                    break
+                outcomes = self.agent.step()
+                if self.first_step is None:
+                    self.first_step = time.time()
+                for outcome in outcomes:
+                    if outcome.job.key in self.sample and outcome.record["error"] is None:
+                        self.files.save_sample(outcome)
+                self._write_all([o.record for o in outcomes])
+        except KeyboardInterrupt:
+            self.files.save_state(self.finished, self.written)
+            raise
+        finally:
+            interrupted.restore()
+            self.feed.close()
+        self.files.save_state(self.finished, self.written)
+
+    def _write_all(self, records: list[dict]) -> None:
+        for record in records:
+            self.files.append(record)
+            k = self._index.get(f"{record['scene_id']}/{record['episode_id']}")
+            if k is not None:
+                self.finished[k] = True
+            self.written += 1
+            self.on_record(record)
+            if self.written % self.checkpoint_every == 0:
+                self.files.save_state(self.finished, self.written)
+
+
+class _CtrlC:
+    """Ctrl-C (SIGINT) as a flag the run checks between steps: a KeyboardInterrupt raised
+    inside a garbage-collection callback (JAX registers one) is printed and dropped, and the run
+    would go on; a second Ctrl-C raises at once. Left alone where SIGINT is ignored (a background
+    job) or outside the main thread."""
+
+    def __init__(self):
+        self.pressed = False
+        self.previous = None
+        if threading.current_thread() is threading.main_thread() \
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self.previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.pressed:
+            raise KeyboardInterrupt
+        self.pressed = True
+
+    def check(self) -> None:
+        if self.pressed:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
