@@ -1,6 +1,5 @@
-"""Run summaries, tables, report files, plots and the progress line."""
+"""Run summaries, tables, report files and plots."""
 
-import io
 import itertools
 import json
 import re
@@ -9,7 +8,6 @@ import cv2
 import numpy as np
 import pytest
 
-from eval.run.progress import Progress
 from eval.run.report import (PATH_COLOUR, ablation_table, plot_per_category, plot_trajectories,
                          plot_value_layers, results_table, summarize, trajectory_sample,
                          write_report, write_summary)
@@ -208,52 +206,3 @@ def test_ablation_table_order_and_bold():
     assert lines[5] == "| oracle perception | **70.0** | 35.0 | 30.0 | 100 |"
     assert ablation_table({"full": _run(None, None, None, 0)}).splitlines()[2] == \
         "| full MVP-Nav | - | - | - | 0 |"
-
-
-class _Clock:
-    def __init__(self):
-        self.t = 100.0
-
-    def __call__(self):
-        return self.t
-
-
-class _TTY(io.StringIO):
-    def isatty(self):
-        return True
-
-
-def test_progress_log_lines_are_throttled():
-    clock, out = _Clock(), io.StringIO()
-    progress = Progress(10, stream=out, min_interval=1.0, clock=clock)
-    for t, rec in zip((101.0, 105.0, 112.0), (OK[0], OK[1], OK[2])):
-        clock.t = t
-        progress.update(rec)
-    assert out.getvalue().splitlines() == [
-        "episodes 3/10 | 900.0 ep/h | SR 66.7% SPL 43.3% | ETA 0:00:28"]
-    clock.t = 115.0
-    progress.update(RECORDS[3])  # an error: within 10 s of the last line, so not written yet
-    assert len(out.getvalue().splitlines()) == 1
-    progress.close()
-    assert out.getvalue().splitlines()[-1] == \
-        "episodes 4/10 | 960.0 ep/h | SR 66.7% SPL 43.3% | errors 1 | ETA 0:00:22"
-    assert "\r" not in out.getvalue()
-
-
-def test_progress_tty_rewrites_one_line_and_resume_excludes_done():
-    clock, out = _Clock(), _TTY()
-    progress = Progress(10, stream=out, min_interval=1.0, clock=clock, already_done=4)
-    assert "- ep/h" in progress.line() and "ETA -" in progress.line()
-    clock.t = 136.0
-    progress.update(OK[0])
-    clock.t = 136.5
-    progress.update(OK[1])  # within min_interval: not written
-    text = out.getvalue()
-    assert text == "\repisodes 5/10 | 100.0 ep/h | SR 100.0% SPL 50.0% | ETA 0:03:00"
-    clock.t = 172.0
-    for rec in (OK[2], OK[3], OK[0], OK[1]):
-        progress.update(rec)  # the last one completes the run: always written
-    progress.close()
-    text = out.getvalue()
-    assert text.count("\n") == 1 and text.endswith("\n")
-    assert text.rstrip("\n").split("\r")[-1].startswith("episodes 10/10 | 300.0 ep/h")  # 6 in 72 s

@@ -115,21 +115,20 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
     for e in errors:
         if (e["scene_id"], e["episode_id"]) not in have:
             files.append(e)
-    bar = Progress(len(feed.keys), stream=stream, already_done=int(scheduler.finished.sum()))
+    bar = Progress(len(feed.keys), stream=stream, already_done=int(scheduler.finished.sum()),
+                   disable=not progress)
     first = []
 
     def on_record(record):
         if not first:
             first.append(time.perf_counter() - started)
-        if progress:
-            bar.update(record)
+        bar.add(record)
 
     scheduler.on_record = on_record
     try:
         scheduler.run()
     finally:
-        if progress:
-            bar.close()
+        bar.close()
         files.close()
     wall = time.perf_counter() - started
     notes = {"geometry": geometry.description, "segmentation": segmentation.description,
