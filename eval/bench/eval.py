@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from eval.agent import BatchAgent
+from eval.bench.report import eval_table
+from eval.bench.stamp import stamp
 from eval.run.config import EvalConfig, backend_specs, protocol_of
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
 from eval.run.evaluate import make_reasoner_from_config, plan_run, settings_from_config
@@ -108,18 +110,8 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
     print(f"{len(records)} episodes of {r.scenes}, batch {r.batch_size}; reference: "
           f"{len(ref_records)} episodes, one at a time, everything recomputed every step"
           + (f"; medians of {repeats} alternating passes" if repeats > 1 else ""))
-    print("| loop | episodes per hour | mean steps | SR |")
-    print("|---|---|---|---|")
-    print(f"| batched, first pass (compiling, or loading the cache) | {cold:.0f} | "
-          f"{row['mean_steps']['batched']:.0f} | {row['success']['batched']:.2f} |")
-    print(f"| batched, warm | {warm:.0f} | {row['mean_steps']['batched']:.0f} | "
-          f"{row['success']['batched']:.2f} |")
-    print(f"| reference | {ref:.0f} | {row['mean_steps']['reference']:.0f} | "
-          f"{row['success']['reference']:.2f} |")
-    print(f"warm batched / reference: {warm / ref:.1f}x")
-    if repeats > 1:
-        print("passes, episodes per hour: warm " + ", ".join(f"{x:.0f}" for x in warm_runs)
-              + "; reference " + ", ".join(f"{x:.0f}" for x in ref_runs))
+    print(eval_table(row))
+    row["stamp"] = stamp()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(row, indent=2))
     return row

@@ -21,6 +21,8 @@ import mvpnav_jax as mj
 
 from eval.bench import reference_planner as ref
 from eval.bench.planner_maps import PlannerMap, planner_map, random_entities
+from eval.bench.report import kernels_planning_table, kernels_single_table
+from eval.bench.stamp import stamp
 from eval.world.scenes.procthor import SceneFormatError, house_to_scene, load_asset_db, load_houses
 
 
@@ -191,24 +193,10 @@ def run(procthor_dir: Path | None, out_path: Path, maps_count=4, repeats=5, batc
         "devices": jax.local_device_count(),
         "kernels": bench_single_kernels(maps, repeats),
     }
-    k = result["kernels"]
-    log("\nsingle map, median ms (compile s apart):")
-    for name, ms in k["median_ms"].items():
-        log(f"  {name:20s} {ms:8.2f}")
-    for name, s in k["compile_s"].items():
-        log(f"  compile {name:20s} {s:6.2f} s")
-    for name, x in k["speedup"].items():
-        log(f"  ratio {name:26s} {x:6.2f}x")
-    log(f"  max |error| m: {k['max_abs_error_m']}")
+    log("\n" + kernels_single_table(result["kernels"]))
     result["planning_step"] = bench_planning_step(maps, batch_sizes, repeats, replan_interval, reference_samples)
-    p = result["planning_step"]
-    log(f"\nplanning step per episode (strategy {p['strategy']}, replan every {replan_interval} steps):")
-    log(f"  {'B':>3} {'reference':>10} {'stage':>8} {'step':>8} {'amortised':>10} {'x amort':>8} {'x every':>8} {'compile':>8}")
-    for B, row in p["by_batch"].items():
-        ms, sp = row["per_episode_ms"], row["speedup_vs_reference"]
-        comp = sum(row["compile_s"].values())
-        log(f"  {B:>3} {ms['reference_full_recompute']:9.1f}ms {ms['plan_stage']:7.2f}ms {ms['plan_step']:7.3f}ms "
-            f"{ms['amortised_step']:9.2f}ms {sp['amortised_step']:7.1f}x {sp['stage_and_step_every_step']:7.1f}x {comp:7.1f}s")
+    log("\n" + kernels_planning_table(result["planning_step"]))
+    result["stamp"] = stamp()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(result, indent=2))
     log(f"\nwrote {out_path}")

@@ -22,6 +22,8 @@ import torch
 
 from eval.world.gssl_scoring import precision_recall, seen_objects
 from eval.bench.rendered_stages import render_stage, roomy_start, scan_and_walk
+from eval.bench.report import perception_table
+from eval.bench.stamp import stamp
 from eval.world.scene_sources import load_scenes
 from eval.world.scenes.vocabulary import CATEGORIES, HM3D_GOALS
 from eval.world.sim import stack_scenes
@@ -104,19 +106,8 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
               "backend": SimulatedGeometry().description}
     print(f"scenes: {len(scenes)} ({spec}); one stage = 30 frames of 160x120; median of {repeats}; "
           f"{torch.get_num_threads()} torch threads")
-    print("| B | stage update, ms per episode | without the free-space rays | simulated backends, "
-          "ms per episode |")
-    print("|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['batch']} | {r['per_episode_ms']:.1f} | "
-              f"{r['without_free_space_per_episode_ms']:.1f} | {r['backend_per_episode_ms']:.1f} |")
-    print("\nGSSL per category (confirmed entities vs objects seen in >= 3 frames):")
-    print("| category | precision (default) | recall (default) | precision (oracle) | recall (oracle) | objects |")
-    print("|---|---|---|---|---|---|")
-    for cat, d in scores["default"].items():
-        o = scores["oracle"].get(cat, {"precision": float("nan"), "recall": float("nan")})
-        print(f"| {cat} | {d['precision']:.2f} | {d['recall']:.2f} | {o['precision']:.2f} | "
-              f"{o['recall']:.2f} | {d['objects']} |")
+    print(perception_table(result))
+    result["stamp"] = stamp()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     return result

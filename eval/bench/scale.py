@@ -25,6 +25,9 @@ import threading
 import time
 from pathlib import Path
 
+from eval.bench.report import scale_table
+from eval.bench.stamp import stamp
+
 __all__ = ["run", "DEFAULT_SOURCES"]
 
 DEFAULT_SOURCES = ("procedural:10", "procedural:100", "procedural:1000", "procthor-dev")
@@ -112,7 +115,7 @@ def run(sources=DEFAULT_SOURCES, episodes: int = 48, batch_size: int = 8, seed: 
         out: Path = Path("bench-results/scale"), procthor: Path | None = None,
         overrides: list[str] | None = None, passes: int = 2) -> list[dict]:
     """Run every source ``passes`` times (1: a cold scene cache; 2: then warm), print the
-    table, write ``out/scale.json``; returns the rows."""
+    table, write ``out/scale.json`` (``{"stamp": ..., "rows": [...]}``); returns the rows."""
     if passes not in (1, 2):
         raise ValueError(f"bench scale: passes must be 1 or 2, got {passes}")
     out = Path(out).absolute()
@@ -138,20 +141,8 @@ def run(sources=DEFAULT_SOURCES, episodes: int = 48, batch_size: int = 8, seed: 
             print(f"  {source} ({cache} caches): {row['episodes']} episodes, "
                   f"{row['episodes_per_hour']:.0f} ep/h, first step at {row['first_step_s']:.1f} s, "
                   f"peak {row['peak_rss_mb']:.0f} MB", flush=True)
-    base = {r["scene_cache_state"]: r for r in rows if r["source"] == rows[0]["source"]}
     print(f"\n{episodes} episodes per source, batch {batch_size}, seed {seed}; "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores")
-    print("| source | houses (loaded) | caches | first step (s) | first record (s) | "
-          "episodes per hour | vs first source | peak memory (MB) | "
-          "memory at 25/50/75/100% (MB) | time to 25/50/75/100% (s) | step compilations |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        ratio = r["episodes_per_hour"] / base[r["scene_cache_state"]]["episodes_per_hour"]
-        steps = sum(r["compilations"]["step per pool shape"].values())
-        print(f"| {r['source']} | {r['houses']} ({r['houses_loaded']}) | {r['scene_cache_state']} "
-              f"| {r['first_step_s']:.1f} | {r['first_record_s']:.1f} | "
-              f"{r['episodes_per_hour']:.0f} | {ratio:.2f}x | "
-              f"{r['peak_rss_mb']:.0f} | {' / '.join(f'{m:.0f}' for m in r['rss_mb_at_quarters'])} "
-              f"| {' / '.join(f'{t:.0f}' for t in r['seconds_at_quarters'])} | {steps} |")
-    (out / "scale.json").write_text(json.dumps(rows, indent=2))
+    print(scale_table(rows))
+    (out / "scale.json").write_text(json.dumps({"stamp": stamp(), "rows": rows}, indent=2))
     return rows

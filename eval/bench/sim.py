@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval.bench.report import sim_table
+from eval.bench.stamp import stamp
 from eval.world.scene_sources import load_scenes
 from eval.world.sim import SimConfig, reset, stack_scenes, step
 from eval.world.sim.render import CameraConfig, render_batch
@@ -83,11 +85,8 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
               "jax_devices": [str(d) for d in jax.devices()], "repeats": repeats, "rows": rows}
     print(f"scenes: {len(scenes)} ({spec}), grid {arrays.shape[0]}x{arrays.shape[1]}, "
           f"{camera.width}x{camera.height} frames, median of {repeats}, {jax.devices()[0].platform}")
-    print("| B | render (ms/batch) | frames/s | compile (s) | sim step (ms/batch) | steps/s |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['batch']} | {1e3 * r['render_s']:.1f} | {r['frames_per_s']:.0f} | "
-              f"{r['render_compile_s']:.1f} | {1e3 * r['step_s']:.2f} | {r['steps_per_s']:.0f} |")
+    print(sim_table(result))
+    result["stamp"] = stamp()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     return result

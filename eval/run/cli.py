@@ -120,6 +120,17 @@ def _parser() -> argparse.ArgumentParser:
                    help="episodes the sequential reference loop runs")
     b.add_argument("--repeats", type=int, default=1,
                    help="warm and reference passes, alternating; medians are reported")
+    rep = bench_sub.add_parser("report", help="the benchmarks' markdown tables from their JSON "
+                               "results, printed or written between a file's bench markers")
+    rep.add_argument("--results", type=Path, default=Path("bench-results"),
+                     help="folder of the JSON results (default: %(default)s; scale from "
+                          "scale/scale.json or scale.json)")
+    written = rep.add_mutually_exclusive_group()
+    written.add_argument("--write", type=Path, metavar="FILE",
+                         help="replace what lies between <!-- bench:NAME --> and "
+                              "<!-- /bench:NAME --> in FILE with NAME's table")
+    written.add_argument("--check", type=Path, metavar="FILE",
+                         help="exit 1, with a diff, when FILE's tables differ from --write's")
 
     episodes = sub.add_parser("episodes", help="fixed episode sets")
     episodes_sub = episodes.add_subparsers(dest="action", required=True)
@@ -220,6 +231,10 @@ def _run(args: argparse.Namespace) -> int:
             from eval.bench.eval import run as bench_eval
 
             bench_eval(cfg, args.reference_episodes, repeats=args.repeats)
+    elif args.command == "bench" and args.target == "report":
+        from eval.bench import report as bench_report
+
+        return bench_report.main(args.results, args.write, args.check)
     elif args.command == "bench" and args.target == "scale":
         from eval.bench import scale as bench_scale
 

@@ -1,0 +1,278 @@
+"""``mvpnav bench report``: the benchmarks' markdown tables, from their JSON results.
+
+The tables are drawn here, one function per benchmark (``TABLES``), and each benchmark prints
+its own with the same function, so a table in the docs is the table the benchmark printed. They
+live in this module rather than in the benchmarks so that drawing them imports neither JAX nor
+torch.
+
+Without ``write`` or ``check`` the tables are printed. ``write=FILE`` replaces what lies between
+``<!-- bench:NAME -->`` and ``<!-- /bench:NAME -->`` in FILE with a stamp line (machine, date,
+commit, versions) and the table of NAME's JSON, and leaves the rest of FILE as it was;
+``check=FILE`` exits 1 (with a diff) when those regions differ from what ``write`` would put
+there. A malformed JSON or a marker opened and not closed is an error (exit 2).
+"""
+from __future__ import annotations
+
+import difflib
+import json
+import math
+import re
+from pathlib import Path
+
+from eval.bench.stamp import describe
+
+__all__ = ["BENCHMARKS", "TABLES", "ReportError", "kernels_table", "sim_table",
+           "perception_table", "eval_table", "scale_table", "result_path", "load", "render",
+           "splice", "main"]
+
+BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale")
+
+
+class ReportError(ValueError):
+    """A result or a docs file that cannot be reported (``mvpnav`` exits 2)."""
+
+
+# --- the tables, one per benchmark (each benchmark prints its own with these) -------------------
+
+def kernels_single_table(k: dict) -> str:
+    """Single-map kernel times, compile times, ratios and errors (``result["kernels"]``)."""
+    samples = f"median of {k['samples']} calls" if "samples" in k else "median"
+    lines = [f"single map, {samples} (compile apart):", "",
+             "| kernel | median (ms) | compile (s) |", "|---|---|---|"]
+    for name, ms in k["median_ms"].items():
+        compile_s = k["compile_s"].get(name)
+        lines.append(f"| {name} | {ms:.2f} | {'' if compile_s is None else f'{compile_s:.2f}'} |")
+    lines += ["", "| ratio | x |", "|---|---|"]
+    lines += [f"| {name} | {x:.2f}x |" for name, x in k["speedup"].items()]
+    errors = ", ".join(f"{name} {e:.2g}" for name, e in k["max_abs_error_m"].items())
+    return "\n".join(lines + ["", f"max abs error (m): {errors}"])
+
+
+def kernels_planning_table(p: dict) -> str:
+    """The batched planning step per episode against the reference (``result["planning_step"]``)."""
+    lines = [f"planning step per episode (strategy {p['strategy']}, replan every "
+             f"{p['replan_interval']} steps):", "",
+             "| B | reference (ms) | stage (ms) | step (ms) | amortised (ms) | x amortised "
+             "| x stage + step every step | compile (s) |", "|---|---|---|---|---|---|---|---|"]
+    for B, row in p["by_batch"].items():
+        ms, sp = row["per_episode_ms"], row["speedup_vs_reference"]
+        comp = sum(row["compile_s"].values())
+        lines.append(f"| {B} | {ms['reference_full_recompute']:.1f} | {ms['plan_stage']:.2f} | "
+                     f"{ms['plan_step']:.3f} | {ms['amortised_step']:.2f} | "
+                     f"{sp['amortised_step']:.1f}x | {sp['stage_and_step_every_step']:.1f}x | "
+                     f"{comp:.1f} |")
+    return "\n".join(lines)
+
+
+def kernels_table(result: dict) -> str:
+    return kernels_single_table(result["kernels"]) + "\n\n" + \
+        kernels_planning_table(result["planning_step"])
+
+
+def sim_table(result: dict) -> str:
+    lines = ["| B | render (ms/batch) | frames/s | compile (s) | sim step (ms/batch) | steps/s |",
+             "|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['batch']} | {1e3 * r['render_s']:.1f} | {r['frames_per_s']:.0f} | "
+                     f"{r['render_compile_s']:.1f} | {1e3 * r['step_s']:.2f} | "
+                     f"{r['steps_per_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def perception_table(result: dict) -> str:
+    lines = ["| B | stage update, ms per episode | without the free-space rays | simulated "
+             "backends, ms per episode |", "|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['batch']} | {r['per_episode_ms']:.1f} | "
+                     f"{r['without_free_space_per_episode_ms']:.1f} | "
+                     f"{r['backend_per_episode_ms']:.1f} |")
+    scores = result["precision_recall"]
+    lines += ["", "GSSL per category (confirmed entities vs objects seen in >= 3 frames):", "",
+              "| category | precision (default) | recall (default) | precision (oracle) | "
+              "recall (oracle) | objects |", "|---|---|---|---|---|---|"]
+    for cat, d in scores["default"].items():
+        o = scores["oracle"].get(cat, {"precision": math.nan, "recall": math.nan})
+        lines.append(f"| {cat} | {d['precision']:.2f} | {d['recall']:.2f} | "
+                     f"{o['precision']:.2f} | {o['recall']:.2f} | {d['objects']} |")
+    return "\n".join(lines)
+
+
+def eval_table(row: dict) -> str:
+    rates, steps, sr = row["episodes_per_hour"], row["mean_steps"], row["success"]
+    lines = ["| loop | episodes per hour | mean steps | SR |", "|---|---|---|---|",
+             f"| batched, first pass (compiling, or loading the cache) | "
+             f"{rates['batched_cold']:.0f} | {steps['batched']:.0f} | {sr['batched']:.2f} |",
+             f"| batched, warm | {rates['batched_warm']:.0f} | {steps['batched']:.0f} | "
+             f"{sr['batched']:.2f} |",
+             f"| reference | {rates['reference']:.0f} | {steps['reference']:.0f} | "
+             f"{sr['reference']:.2f} |",
+             "", f"warm batched / reference: {row['speedup_warm_vs_reference']:.1f}x"]
+    runs = row.get("runs", {})
+    if row.get("repeats", 1) > 1 and runs:
+        lines.append("passes, episodes per hour: warm "
+                     + ", ".join(f"{x:.0f}" for x in runs["batched_warm"])
+                     + "; reference " + ", ".join(f"{x:.0f}" for x in runs["reference"]))
+    return "\n".join(lines)
+
+
+def scale_table(result: dict | list) -> str:
+    """``result``: ``{"rows": [...]}`` (or the bare list of rows an older scale.json holds);
+    ratios are against the first source with the same caches."""
+    rows = result["rows"] if isinstance(result, dict) else result
+    lines = ["| source | houses (loaded) | caches | first step (s) | first record (s) | "
+             "episodes per hour | vs first source | peak memory (MB) | "
+             "memory at 25/50/75/100% (MB) | time to 25/50/75/100% (s) | step compilations |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    base = {r["scene_cache_state"]: r for r in rows if r["source"] == rows[0]["source"]}
+    for r in rows:
+        first = base.get(r["scene_cache_state"])
+        ratio = f"{r['episodes_per_hour'] / first['episodes_per_hour']:.2f}x" if first else "-"
+        steps = sum(r["compilations"]["step per pool shape"].values())
+        reached = (" / ".join(f"{t:.0f}" for t in r["seconds_at_quarters"])
+                   if "seconds_at_quarters" in r else "-")  # not in a scale.json before them
+        lines.append(f"| {r['source']} | {r['houses']} ({r['houses_loaded']}) | "
+                     f"{r['scene_cache_state']} | {r['first_step_s']:.1f} | "
+                     f"{r['first_record_s']:.1f} | {r['episodes_per_hour']:.0f} | {ratio} | "
+                     f"{r['peak_rss_mb']:.0f} | "
+                     f"{' / '.join(f'{m:.0f}' for m in r['rss_mb_at_quarters'])} | "
+                     f"{reached} | {steps} |")
+    return "\n".join(lines)
+
+
+TABLES = {"kernels": kernels_table, "sim": sim_table, "perception": perception_table,
+          "eval": eval_table, "scale": scale_table}
+
+
+# --- results ----------------------------------------------------------------------------------
+
+def result_path(results: Path, name: str) -> Path | None:
+    """Where ``name``'s JSON lies in ``results`` (scale: scale/scale.json, else scale.json);
+    None when it is not there."""
+    results = Path(results)
+    candidates = ([results / "scale" / "scale.json", results / "scale.json"] if name == "scale"
+                  else [results / f"{name}.json"])
+    return next((p for p in candidates if p.is_file()), None)
+
+
+def load(path: Path, name: str) -> dict:
+    """A benchmark's JSON as an object (an older scale.json, a bare list of rows, becomes
+    ``{"rows": [...]}``, with no stamp)."""
+    try:
+        result = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as err:
+        raise ReportError(f"{path}: not valid JSON: {err.msg} (line {err.lineno}, column "
+                          f"{err.colno})") from None
+    except UnicodeDecodeError as err:
+        raise ReportError(f"{path}: not valid JSON: {err}") from None
+    if name == "scale" and isinstance(result, list):
+        result = {"rows": result}
+    if not isinstance(result, dict):
+        raise ReportError(f"{path}: a bench {name} result is a JSON object, this file holds a "
+                          f"{type(result).__name__}")
+    return result
+
+
+def render(name: str, result: dict, path: Path | str = "result") -> str:
+    """The stamp line and the table of ``name``'s result (``path`` names it in errors)."""
+    try:
+        return describe(result.get("stamp")) + "\n\n" + TABLES[name](result)
+    except KeyError as err:
+        raise ReportError(f"{path}: not a bench {name} result: missing key "
+                          f"{err.args[0]!r}") from None
+    except (TypeError, ValueError, AttributeError, IndexError, ZeroDivisionError) as err:
+        raise ReportError(f"{path}: not a bench {name} result: {err}") from None
+
+
+def render_all(results: Path) -> dict[str, tuple[Path, str]]:
+    """``{name: (json path, stamp line and table)}`` for each benchmark with a JSON in
+    ``results``."""
+    found = {}
+    for name in BENCHMARKS:
+        path = result_path(results, name)
+        if path is not None:
+            found[name] = (path, render(name, load(path, name), path))
+    return found
+
+
+# --- the docs file ----------------------------------------------------------------------------
+
+MARKER = re.compile(r"<!--\s*(/?)bench:([A-Za-z0-9_.-]+)\s*-->")
+
+
+def regions(text: str, path: Path | str = "file") -> list[tuple[str, int, int]]:
+    """``(name, start, end)`` of what lies between each pair of markers in ``text``."""
+    found, open_ = [], None
+    for m in MARKER.finditer(text):
+        closing, name = bool(m.group(1)), m.group(2)
+        line = text.count("\n", 0, m.start()) + 1
+        if name not in BENCHMARKS:
+            raise ReportError(f"{path}:{line}: {m.group(0)} names no benchmark (one of "
+                              f"{', '.join(BENCHMARKS)})")
+        if open_ is None and closing:
+            raise ReportError(f"{path}:{line}: {m.group(0)} closes a marker that was not opened")
+        if open_ is not None and not (closing and name == open_[0]):
+            raise ReportError(f"{path}:{open_[2]}: <!-- bench:{open_[0]} --> is opened and not "
+                              f"closed (the next marker is {m.group(0)} on line {line})")
+        if closing:
+            found.append((name, open_[1], m.start()))
+            open_ = None
+        else:
+            open_ = (name, m.end(), line)
+    if open_ is not None:
+        raise ReportError(f"{path}:{open_[2]}: <!-- bench:{open_[0]} --> is opened and not closed")
+    return found
+
+
+def splice(text: str, blocks: dict[str, str], path: Path | str = "file"
+           ) -> tuple[str, list[str], list[str]]:
+    """``text`` with each marked region whose benchmark is in ``blocks`` replaced by its block;
+    (new text, the names written, the names of markers with no block, left as they were)."""
+    out, last, written, missing = [], 0, [], []
+    for name, start, end in regions(text, path):
+        if name not in blocks:
+            missing.append(name)
+            continue
+        out += [text[last:start], "\n\n" + blocks[name] + "\n\n"]
+        last = end
+        written.append(name)
+    return "".join(out) + text[last:], written, missing
+
+
+def _names(names) -> str:
+    return ", ".join(dict.fromkeys(names)) or "none"
+
+
+def main(results: Path = Path("bench-results"), write: Path | None = None,
+         check: Path | None = None, out=print) -> int:
+    """Print the tables, or write them into ``write``, or compare them with ``check``'s (1 when
+    they differ); a bad JSON or docs file raises ``ReportError``."""
+    if write is not None and check is not None:
+        raise ReportError("give --write or --check, not both")
+    found = render_all(results)
+    if write is None and check is None:
+        if not found:
+            raise FileNotFoundError(f"no benchmark results in {results} (looked for "
+                                    f"{', '.join(f'{n}.json' for n in BENCHMARKS)})")
+        out("\n\n".join(f"## bench {name} ({path})\n\n{block}"
+                        for name, (path, block) in found.items()))
+        return 0
+    target = Path(write if write is not None else check)
+    text = target.read_text()
+    new, written, missing = splice(text, {n: b for n, (_, b) in found.items()}, target)
+    unplaced = [n for n in found if n not in written]
+    if write is not None:
+        if new != text:
+            target.write_text(new)
+        out(f"{target}: wrote {_names(written)}; markers with no JSON in {results} (left as "
+            f"they were): {_names(missing)}"
+            + (f"; results with no marker: {_names(unplaced)}" if unplaced else ""))
+        return 0
+    if new == text:
+        out(f"{target}: the tables of {_names(written)} are up to date"
+            + (f"; markers with no JSON in {results}: {_names(missing)}" if missing else ""))
+        return 0
+    diff = difflib.unified_diff(text.splitlines(keepends=True), new.splitlines(keepends=True),
+                                str(target), f"{target} (from {results})", n=1)
+    out("".join(diff).rstrip("\n"))
+    out(f"{target}: stale tables; run mvpnav bench report --results {results} --write {target}")
+    return 1
