@@ -1,4 +1,5 @@
 """The MVP-Nav agent: its map reads, and its mode transitions on a real (procedural) house."""
+import dataclasses
 import math
 
 import numpy as np
@@ -236,7 +237,8 @@ def test_a_stage_cut_off_by_the_inflation_plans_on_the_uninflated_map(house, doo
     goal = np.array([[4.0, y]], np.float32)
     args = (G.to_entities(agent.perception.gssl, 8), pose, np.zeros(1, np.float32),
             np.zeros(1, np.float32), goal, np.ones(1, bool))
-    goals, has_goal, fields = agent.planner.stage(agent.obstacle[[0]], agent.unknown[[0]], *args)
+    goals, has_goal, fields = agent.planner.stage(agent.obstacle[[0]], agent.unknown[[0]], *args,
+                                                  agent._rows_params([0]))
     assert not agent._reaches(fields[0], pose[0])
     agent._uninflated_where_cut_off([0], *args, goals, has_goal, fields)
     assert agent._reaches(fields[0], pose[0]) == (door > 0)
@@ -292,3 +294,37 @@ def test_a_free_slot_is_not_rendered(house):
     frame = render(stack_scenes([house[0]]), 0, np.asarray(agent.sim.pose[1]), agent.camera)
     np.testing.assert_array_equal(agent.obs.depth[1], np.asarray(frame.depth))
     np.testing.assert_array_equal(agent.obs.rgb[1], np.asarray(frame.rgb))
+
+
+def test_slots_with_their_own_params_give_the_records_of_agents_with_those_params(house):
+    # a sweep point's params travel with its job; an eval's are the agent's: both run the same
+    # traced kernels, so the records are equal bit for bit, whoever the slot's neighbours are
+    from eval.world.protocol import Protocol
+
+    episodes = sample_episodes(house[0], 4, seed=0)[:2]
+    base = AgentSettings(protocol=Protocol(max_steps=80))
+    other = base.params.replace(sigma_theta=math.radians(5.0), explore_weight=0.0, k_unknown=2.0)
+
+    def job(k, params=None):
+        ep = episodes[k]
+        return EpisodeJob(f"{ep.scene_id}/{ep.episode_id}", ep, house[0], 7 + k, params)
+
+    def run(agent, jobs):
+        for slot, j in enumerate(jobs):
+            agent.start(slot, j)
+        done = {}
+        while len(done) < len(jobs):
+            done |= {o.job.key: o for o in agent.step()}
+        return {k: ({f: v for f, v in o.record.items() if not f.endswith("_s")}, o.trajectory)
+                for k, o in done.items()}
+
+    pair = run(_agent(house, base, batch_size=2), [job(0, other), job(1)])
+    alone_other = run(_agent(house, dataclasses.replace(base, params=other)), [job(0)])
+    alone_base = run(_agent(house, base), [job(0)])
+    key = job(0).key
+    assert pair[key][0] == alone_other[key][0]
+    np.testing.assert_array_equal(pair[key][1], alone_other[key][1])
+    assert not np.array_equal(alone_base[key][1], alone_other[key][1])  # the params took effect
+    # a job may not change a compiled shape
+    with pytest.raises(ValueError, match="window_radius"):
+        _agent(house, base)._start(0, job(0, base.params.replace(window_radius=2.0)), False)

@@ -38,6 +38,11 @@ def poses_on(m, rng, n):
     return np.array([[x, y, rng.uniform(-math.pi, math.pi)] for x, y in xy], np.float32)
 
 
+def _rows(params, n):
+    """``params`` for n episodes: every leaf f32[n]."""
+    return jax.tree_util.tree_map(lambda v: np.full(n, v, np.float32), params)
+
+
 @pytest.mark.parametrize("floor_check", [False, True])
 def test_windowed_steps_equal_whole_map_steps(house_maps, floor_check):
     rng = np.random.default_rng(3)
@@ -54,8 +59,9 @@ def test_windowed_steps_equal_whole_map_steps(house_maps, floor_check):
         cameras = [camera_at(p) for p in poses]
         floors = rng.random((B, 120, 160)) < 0.5
         camera = mj.CameraView(*(np.stack([c[k] for c in cameras]) for k in range(3)), floors)
-        planner = Planner(grid.cell_size, P, B, floor_check=floor_check)
-        plan = planner.step(obstacle, field, goal, poses, camera if floor_check else None)
+        planner = Planner(grid.cell_size, B, float(P.window_radius), floor_check=floor_check)
+        plan = planner.step(obstacle, field, goal, poses, _rows(P, B),
+                            camera if floor_check else None)
 
         whole = jax.jit(lambda o, f, g, p, cam: mj.plan_step(o, f, g, p, P, grid, cam,
                                                              window_cells=STEP_WINDOW))
@@ -94,12 +100,12 @@ def test_the_agents_footprint_is_free_in_its_plans():
     np.testing.assert_array_equal(cleared[0, :20], obstacle[0, :20])
     goal = np.array([[0.5, 1.5]], np.float32)
     for footprint, reaches in ((0.18, True), (0.0, False)):
-        planner = Planner(c, P, 1, floor_check=False, footprint=footprint)
+        planner = Planner(c, 1, float(P.window_radius), floor_check=False, footprint=footprint)
         entities = jax.tree_util.tree_map(lambda x: x[None], mj.Entities.empty(2))
         _, _, field = planner.stage(obstacle, np.zeros_like(obstacle), entities, pose,
                                     np.zeros(1, np.float32), np.ones(1, np.float32), goal,
-                                    np.ones(1, bool))
+                                    np.ones(1, bool), _rows(P, 1))
         assert bool(np.isfinite(field[0][30, 41])) == reaches
-        plan = planner.step(obstacle, np.stack(field), goal, pose, None)
+        plan = planner.step(obstacle, np.stack(field), goal, pose, _rows(P, 1), None)
         moved = np.hypot(*(np.asarray(plan.projected_target[0]) - pose[0, :2])) > 0.5
         assert moved == reaches

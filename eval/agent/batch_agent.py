@@ -45,8 +45,8 @@ from eval.world.scenes import Scene
 from eval.world.scenes.vocabulary import CATEGORIES, category_id
 from eval.world.sim import CameraConfig, ScenePool, SimState, render, reset, step
 from eval.world.sim.scene_pool import bucket
-from mvpnav_jax import (MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView, batched,
-                        resolve_strategy)
+from mvpnav_jax import (MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, CameraView, PlannerParams,
+                        batched, resolve_strategy)
 from perception import gssl as G
 from perception import occupancy
 from perception.backends import RenderedStage
@@ -67,14 +67,16 @@ SCAN, NAVIGATE, JUDGE, RECOVER = "scan", "navigate", "judge", "recover"
 
 @dataclasses.dataclass(frozen=True)
 class EpisodeJob:
-    """One episode to run: ``key`` "scene/episode", its house (a ``Scene``, or a function that
-    loads it: the agent's ``ScenePool`` loads a house once, when an episode first needs it) and
-    its own seed (every random stream of the episode derives from it)."""
+    """One episode to run: ``key`` (unique in the run, "scene/episode" in an eval), its house
+    (a ``Scene``, or a function that loads it: the agent's ``ScenePool`` loads a house once, when
+    an episode first needs it), its own seed (every random stream of the episode derives from it)
+    and its planner hyperparameters (None: the agent's; a sweep gives each point's)."""
 
     key: str
     episode: Episode
     scene: Scene | Callable[[], Scene]
     seed: int
+    params: PlannerParams | None = None
 
     def load_scene(self) -> Scene:
         return self.scene if isinstance(self.scene, Scene) else self.scene()
@@ -153,9 +155,11 @@ class BatchAgent:
         self.pool = pool or ScenePool(B + 1, B, cell_size)
         self.cell = self.pool.cell_size
         self.shape = (0, 0)  # the maps' storage: the largest slot map so far
-        self.planner = Planner(self.cell, settings.params, B,
+        self.planner = Planner(self.cell, B, float(settings.params.window_radius),
                                floor_check=settings.semantic_reprojection,
                                footprint=settings.protocol.agent_radius)
+        # each slot's planner hyperparameters, leaves f32[B]: traced arguments of the kernels
+        self.params = jax.tree_util.tree_map(lambda v: np.full(B, v, np.float32), settings.params)
         self.corner = np.zeros((B, 2), np.float32)  # each slot's map corner (its grid's origin)
         self.extent = np.ones((B, 2), np.int64)  # each slot's map shape (its grid's)
         self.slots: list[_Slot | None] = [None] * B
@@ -263,6 +267,7 @@ class BatchAgent:
 
     def _start(self, slot: int, job: EpisodeJob, snapshot: bool) -> None:
         ep = job.episode
+        params = self._params_of(job)
         house = self.pool.acquire(ep.scene_id, job.load_scene)
         scene = self.pool.scene(house)
         try:
@@ -275,6 +280,9 @@ class BatchAgent:
                   want_snapshot=snapshot)
         s.positions.append(np.asarray(ep.start_position, np.float32))
         self.slots[slot] = s
+        for row, value in zip(jax.tree_util.tree_leaves(self.params),
+                              jax.tree_util.tree_leaves(params)):
+            row[slot] = value
         # the map: the house's grid padded to whole crops, so stage solves compile for a few
         # shapes whatever the houses' sizes
         extent = tuple(bucket(n, CROP_STEP) for n in scene.grid.shape)
@@ -293,6 +301,21 @@ class BatchAgent:
         self.occupied[slot] = False
         self.field[slot] = np.inf
         self.goal[slot] = 0.0
+
+    def _params_of(self, job: EpisodeJob) -> PlannerParams:
+        """The job's planner hyperparameters (the agent's when it names none). The window radius
+        fixes a compiled shape (``Planner``), so a job may not change it."""
+        params = job.params if job.params is not None else self.settings.params
+        if float(params.window_radius) != float(self.settings.params.window_radius):
+            raise ValueError(f"episode {job.key}: window_radius {float(params.window_radius)} "
+                             f"differs from the agent's {float(self.settings.params.window_radius)}"
+                             " (it fixes a compiled shape: run it on an agent of its own)")
+        return params
+
+    def _rows_params(self, rows) -> PlannerParams:
+        """The planner hyperparameters of slots ``rows``, leaves f32[E]."""
+        rows = np.asarray(rows, np.int64)
+        return jax.tree_util.tree_map(lambda x: x[rows], self.params)
 
     # ------------------------------------------------------------------ the loop
 
@@ -316,8 +339,8 @@ class BatchAgent:
         plan = None
         self._blocked_plan = np.zeros(self.B, bool)
         if any(s is not None and s.phase == NAVIGATE for s in self.slots):
-            plan = self.planner.step(self.obstacle, self.field, self.goal, local, self._camera(),
-                                     self.extent)
+            plan = self.planner.step(self.obstacle, self.field, self.goal, local, self.params,
+                                     self._camera(), self.extent)
             plan_action = np.asarray(plan.action)
             self._blocked_plan = ~(np.asarray(plan.local_reachable) & np.asarray(plan.floor_ok))
         actions = np.full(self.B, STOP, np.int32)
@@ -457,7 +480,7 @@ class BatchAgent:
             s.needs_stage = True  # the collision closed g_mid: the steps would push into it
         s.stage_steps += 1
         gap = float(np.hypot(*(local[:2] - self.goal[b])))
-        entering = s.goal_far and gap <= float(cfg.params.replan_radius)
+        entering = s.goal_far and gap <= float(self.params.replan_radius[b])
         if entering and s.mode == "explore" and s.stage_steps >= cfg.min_stage_steps:
             s.needs_stage = True
         elif s.stage_steps >= cfg.stage_max_steps or bool(self.buffer.full[b]):
@@ -551,7 +574,7 @@ class BatchAgent:
                                  cfg.planner_entities)
         goals, has_goal, fields = self.planner.stage(
             [self._maps(b, "obstacle")[0] for b in rows], [self._maps(b, "unknown")[0] for b in rows],
-            entities, poses, headings, explore, goal, use_goal)
+            entities, poses, headings, explore, goal, use_goal, self._rows_params(rows))
         self._uninflated_where_cut_off(rows, entities, poses, headings, explore, goal, use_goal,
                                        goals, has_goal, fields)
         for k, b in enumerate(rows):
@@ -559,7 +582,7 @@ class BatchAgent:
             self.field[b][self._view(b)] = fields[k]
             self.goal[b] = goals[k]
             s.goal_far = float(np.hypot(*(goals[k] - poses[k, :2]))) > float(
-                cfg.params.replan_radius)
+                self.params.replan_radius[b])
             s.needs_stage, s.stage_steps = False, 0
             if not has_goal[k]:  # nothing to go to: wander, then look again
                 s.phase, s.todo = RECOVER, cfg.recovery_steps
@@ -639,7 +662,7 @@ class BatchAgent:
             ents = jax.tree_util.tree_map(lambda x: np.asarray(x)[cut], entities)
             g, h, f = self.planner.stage(relaxed, [self._maps(rows[k], "unknown")[0] for k in cut],
                                          ents, poses[cut], headings[cut], explore[cut], goal[cut],
-                                         use_goal[cut])
+                                         use_goal[cut], self._rows_params([rows[k] for k in cut]))
             for n, k in enumerate(cut):
                 if self._reaches(f[n], poses[k]):
                     goals[k], has_goal[k], fields[k] = g[n], h[n], f[n]
@@ -731,7 +754,8 @@ class BatchAgent:
         """The value layers of slot ``b``'s first decision, for the report's figure."""
         one = jax.tree_util.tree_map(lambda x: x[k], entities)
         plan = self.planner.layers(*self._maps(b, "obstacle", "unknown"), one, pose, heading,
-                                   explore, goal, use_goal)
+                                   explore, goal, use_goal,
+                                   jax.tree_util.tree_map(lambda x: x[b], self.params))
         layers = {name: np.asarray(v) for name, v in plan.layers._asdict().items()}
         return {**layers, "pose": pose.copy(), "goal": np.asarray(plan.goal),
                 "origin": np.zeros(2, np.float32), "cell_size": self.cell,

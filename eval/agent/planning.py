@@ -145,17 +145,23 @@ class Planner:
     """Batched planning for ``batch_size`` slots on maps of ``cell_size`` cells, each episode's of
     its own shape.
 
+    Every call takes the planner's hyperparameters per episode (a ``PlannerParams`` whose leaves
+    have the episodes' leading axis): they are traced arguments of the compiled kernels, so slots
+    running different sweep points share one program.
+
     Args:
       cell_size: metres.
-      params: the planner's hyperparameters (shared by the batch).
       batch_size: B.
+      window_radius: metres, the largest ``PlannerParams.window_radius`` the steps will see: it
+        fixes the compiled size of the local solve's window (a static shape), so episodes whose
+        window radii differ run on planners of their own.
       floor_check: whether steps run the floor-mask safety check (the semantic re-projection).
       strategy: ``mvpnav_jax.batched``'s.
       footprint: metres around the agent whose cells count as free in every plan
         (``clear_footprint``); 0: none.
     """
 
-    def __init__(self, cell_size: float, params: PlannerParams, batch_size: int,
+    def __init__(self, cell_size: float, batch_size: int, window_radius: float,
                  floor_check: bool = True, strategy: str = "auto", footprint: float = 0.0):
         self.cell_size = cell_size
         self.footprint = footprint
@@ -164,16 +170,16 @@ class Planner:
 
         window = GridSpec((2 * _STEP_HALF + 1,) * 2, cell_size, (0.0, 0.0))
         # the local solve needs only the window_radius around the agent
-        solve = min(STEP_WINDOW, math.ceil(float(params.window_radius) / cell_size))
+        solve = min(STEP_WINDOW, math.ceil(float(window_radius) / cell_size))
         kw = dict(window_cells=STEP_WINDOW, solve_cells=solve)
 
-        def step_one(obstacle, field, goal, pose, camera):
+        def step_one(obstacle, field, goal, pose, params, camera):
             return plan_step(obstacle, field, goal, pose, params, window, camera, **kw)
 
-        def step_blind(obstacle, field, goal, pose):
+        def step_blind(obstacle, field, goal, pose, params):
             return plan_step(obstacle, field, goal, pose, params, window, **kw)
 
-        self._params, self._strategy = params, strategy
+        self._strategy = strategy
         self._vectorised = resolve_strategy(strategy) == "vmap"
         self._stages: dict[tuple[int, int], object] = {}  # a jitted solver per crop shape
         self._step = jax.jit(batched(step_one if floor_check else step_blind, strategy))
@@ -182,9 +188,10 @@ class Planner:
     def _stage_fn(self, shape: tuple[int, int]):
         """The batched stage solver on crops of ``shape``."""
         if shape not in self._stages:
-            grid, params = GridSpec(shape, self.cell_size, (0.0, 0.0)), self._params
+            grid = GridSpec(shape, self.cell_size, (0.0, 0.0))
 
-            def stage_one(obstacle, unknown, entities, pose, heading, explore, goal, use_goal):
+            def stage_one(obstacle, unknown, entities, pose, heading, explore, goal, use_goal,
+                          params):
                 return plan_stage(obstacle, unknown, entities, pose, heading, params, grid,
                                   explore, goal, use_goal)
 
@@ -192,10 +199,10 @@ class Planner:
         return self._stages[shape]
 
     def stage(self, obstacle, unknown, entities: Entities, pose, heading, explore, goal,
-              use_goal) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+              use_goal, params: PlannerParams) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
         """Stage plans of E episodes: obstacle, unknown E bool maps [h_e, w_e] (each episode's
         own shape); entities [E, N]; pose f32[E, 3] (map frame); heading, explore f32[E]; goal
-        f32[E, 2] and use_goal bool[E], the find-mode approach points.
+        f32[E, 2] and use_goal bool[E], the find-mode approach points; params with leaves [E].
 
         Returns:
           (g_mid f32[E, 2] map frame, has_goal bool[E], E fields f32[h_e, w_e], +inf off the
@@ -206,6 +213,7 @@ class Planner:
         heading, explore = np.asarray(heading, np.float32), np.asarray(explore, np.float32)
         use_goal = np.asarray(use_goal, bool)
         entities = jax.tree_util.tree_map(np.asarray, entities)
+        params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
         n = len(pose)
         c = self.cell_size
         obstacle = [np.asarray(o, bool) for o in obstacle]
@@ -228,7 +236,8 @@ class Planner:
             local_pose[:, :2] -= shift
             args = (np.stack([crop(obstacle, k) for k in group]),
                     np.stack([crop(unknown, k) for k in group]), ents, local_pose,
-                    heading[group], explore[group], goal[group] - shift, use_goal[group])
+                    heading[group], explore[group], goal[group] - shift, use_goal[group],
+                    jax.tree_util.tree_map(lambda x: x[group], params))
             solve = self._stage_fn(shape)
             if self._vectorised:
                 plan = solve(*_pad(args, bucket_size(len(group), self.batch_size)))
@@ -245,23 +254,25 @@ class Planner:
         return out_goal, out_has, out_field
 
     def layers(self, obstacle, unknown, entities: Entities, pose, heading, explore, goal,
-               use_goal) -> StagePlan:
+               use_goal, params: PlannerParams) -> StagePlan:
         """One episode's stage plan on its whole map [H, W] with its value layers (for the
-        report's figure)."""
+        report's figure); params with scalar leaves."""
         shape = tuple(np.shape(obstacle))
         if shape not in self._layers:
-            grid, params = GridSpec(shape, self.cell_size, (0.0, 0.0)), self._params
-            self._layers[shape] = jax.jit(lambda *a: plan_stage(*a[:5], params, grid, *a[5:],
+            grid = GridSpec(shape, self.cell_size, (0.0, 0.0))
+            self._layers[shape] = jax.jit(lambda *a: plan_stage(*a[:5], a[-1], grid, *a[5:-1],
                                                                 return_layers=True))
         return self._layers[shape](obstacle, unknown, entities, jnp.asarray(pose, jnp.float32),
                                    jnp.float32(heading), jnp.float32(explore),
-                                   jnp.asarray(goal, jnp.float32), jnp.bool_(use_goal))
+                                   jnp.asarray(goal, jnp.float32), jnp.bool_(use_goal),
+                                   params.as_arrays())
 
-    def step(self, obstacle, field, goal, pose, camera: CameraView | None,
+    def step(self, obstacle, field, goal, pose, params: PlannerParams, camera: CameraView | None,
              extent: np.ndarray | None = None) -> StepPlan:
         """One step of all B slots: obstacle bool[B, H, W], field f32[B, H, W], goal f32[B, 2],
-        pose f32[B, 3] (map frame), camera a ``CameraView`` of [B, ...] arrays (map frame),
-        extent i64[B, 2] each map's own shape within the storage (``step_windows``).
+        pose f32[B, 3] (map frame), params with leaves [B], camera a ``CameraView`` of [B, ...]
+        arrays (map frame), extent i64[B, 2] each map's own shape within the storage
+        (``step_windows``).
 
         Each slot's step runs on the windows of its maps around the agent (``step_windows``),
         all that ``plan_step`` reads; the plan's points are in the map frame.
@@ -273,7 +284,8 @@ class Planner:
         local_pose[:, :2] -= offset
         if self.footprint > 0:
             obstacle = clear_footprint(obstacle, local_pose, self.footprint, self.cell_size)
-        args = (obstacle, field, np.asarray(goal, np.float32) - offset, local_pose)
+        args = (obstacle, field, np.asarray(goal, np.float32) - offset, local_pose,
+                jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params))
         if self.floor_check:
             # p_cam = R (p_window + offset) + t
             shift = np.concatenate([offset, np.zeros((len(pose), 1), np.float32)], -1)
