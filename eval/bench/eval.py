@@ -16,7 +16,6 @@ reported (runs on these machines vary by 10% or more).
 from __future__ import annotations
 
 import dataclasses
-import json
 import platform
 import tempfile
 import time
@@ -26,7 +25,7 @@ import numpy as np
 
 from eval.agent import BatchAgent
 from eval.bench.report import eval_table
-from eval.bench.stamp import stamp
+from eval.bench.stamp import write_result
 from eval.run.config import EvalConfig, backend_specs, protocol_of
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
 from eval.run.evaluate import make_reasoner_from_config, plan_run, settings_from_config
@@ -111,7 +110,5 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
           f"{len(ref_records)} episodes, one at a time, everything recomputed every step"
           + (f"; medians of {repeats} alternating passes" if repeats > 1 else ""))
     print(eval_table(row))
-    row["stamp"] = stamp()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(row, indent=2))
+    write_result(out, row)
     return row

@@ -7,7 +7,6 @@ reported as medians; compile time is measured apart from the steady state.
 from __future__ import annotations
 
 import functools
-import json
 import platform
 import time
 from pathlib import Path
@@ -22,7 +21,7 @@ import mvpnav_jax as mj
 from eval.bench import reference_planner as ref
 from eval.bench.planner_maps import PlannerMap, planner_map, random_entities
 from eval.bench.report import kernels_planning_table, kernels_single_table
-from eval.bench.stamp import stamp
+from eval.bench.stamp import write_result
 from eval.world.scenes.procthor import SceneFormatError, house_to_scene, load_asset_db, load_houses
 
 
@@ -196,8 +195,6 @@ def run(procthor_dir: Path | None, out_path: Path, maps_count=4, repeats=5, batc
     log("\n" + kernels_single_table(result["kernels"]))
     result["planning_step"] = bench_planning_step(maps, batch_sizes, repeats, replan_interval, reference_samples)
     log("\n" + kernels_planning_table(result["planning_step"]))
-    result["stamp"] = stamp()
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(result, indent=2))
+    write_result(out_path, result)
     log(f"\nwrote {out_path}")
     return result

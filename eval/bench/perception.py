@@ -12,7 +12,6 @@ perception, on the largest batch's stages.
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ import torch
 from eval.world.gssl_scoring import precision_recall, seen_objects
 from eval.bench.rendered_stages import render_stage, roomy_start, scan_and_walk
 from eval.bench.report import perception_table
-from eval.bench.stamp import stamp
+from eval.bench.stamp import write_result
 from eval.world.scene_sources import load_scenes
 from eval.world.scenes.vocabulary import CATEGORIES, HM3D_GOALS
 from eval.world.sim import stack_scenes
@@ -107,7 +106,5 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
     print(f"scenes: {len(scenes)} ({spec}); one stage = 30 frames of 160x120; median of {repeats}; "
           f"{torch.get_num_threads()} torch threads")
     print(perception_table(result))
-    result["stamp"] = stamp()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    write_result(out, result)
     return result

@@ -9,7 +9,6 @@ with random actions (STOP excluded, so no episode ends early).
 from __future__ import annotations
 
 import functools
-import json
 import platform
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.bench.report import sim_table
-from eval.bench.stamp import stamp
+from eval.bench.stamp import write_result
 from eval.world.scene_sources import load_scenes
 from eval.world.sim import SimConfig, reset, stack_scenes, step
 from eval.world.sim.render import CameraConfig, render_batch
@@ -86,7 +85,5 @@ def run(spec: str, asset_db, num_scenes: int, batch_sizes, repeats: int, out: Pa
     print(f"scenes: {len(scenes)} ({spec}), grid {arrays.shape[0]}x{arrays.shape[1]}, "
           f"{camera.width}x{camera.height} frames, median of {repeats}, {jax.devices()[0].platform}")
     print(sim_table(result))
-    result["stamp"] = stamp()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    write_result(out, result)
     return result

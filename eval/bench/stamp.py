@@ -7,13 +7,14 @@ when a stamp is taken, not before.
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import platform
 import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["stamp", "git_commit", "describe"]
+__all__ = ["stamp", "git_commit", "describe", "write_result"]
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -82,3 +83,12 @@ def describe(stamp: dict | None) -> str:
     parts = [machine, stamp.get("date") or "date not recorded",
              f"commit {commit}" if commit else "no git commit", versions]
     return "stamp: " + "; ".join(p for p in parts if p)
+
+
+def write_result(path: Path, result: dict) -> Path:
+    """``result`` with its ``"stamp"`` added, written as JSON to ``path`` (folders made)."""
+    result["stamp"] = stamp()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2))
+    return path
