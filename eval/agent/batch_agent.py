@@ -67,7 +67,8 @@ SCAN, NAVIGATE, JUDGE, RECOVER = "scan", "navigate", "judge", "recover"
 
 @dataclasses.dataclass(frozen=True)
 class EpisodeJob:
-    """One episode to run: ``key`` (unique in the run, "scene/episode" in an eval), its house
+    """One episode to run: ``key`` "scene/episode" (it also seeds the episode's reasoning and
+    judge, so a sweep's points of one episode share it), its house
     (a ``Scene``, or a function that loads it: the agent's ``ScenePool`` loads a house once, when
     an episode first needs it), its own seed (every random stream of the episode derives from it)
     and its planner hyperparameters (None: the agent's; a sweep gives each point's)."""

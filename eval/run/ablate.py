@@ -1,7 +1,9 @@
 """``mvpnav ablate``: the paper's ablations (``configs/ablations.yaml``) on the same episodes, each
-a run in its own subfolder of ``run.out``, and the table in the form of the paper's."""
+a run in its own subfolder of ``run.out``, and the table in the form of the paper's, with 95%
+bootstrap intervals and the paired difference of each row to the first (``eval.run.stats``)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from eval.run.config import EvalConfig, apply_overrides, load_ablations
@@ -25,11 +27,13 @@ def run_ablations(cfg: EvalConfig, path: str | Path | None = None, only=None, *,
     if unknown:
         raise ValueError(f"unknown ablation {unknown[0]!r}; known: {', '.join(ablations)}")
     out = Path(cfg.run.out)
-    results = {}
+    results, records = {}, {}
     for name in names:
         run_cfg = apply_overrides(cfg, ablations[name] + [f"run.out={out / name}"])
         results[name] = run_eval(run_cfg, resume=resume)
-    table = ablation_table(results)
+        lines = (Path(run_cfg.run.out) / "episodes.jsonl").read_text().splitlines()
+        records[name] = [json.loads(line) for line in lines if line.strip()]
+    table = ablation_table(results, records)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.md").write_text(table + "\n")
     return table

@@ -100,6 +100,16 @@ def _parser() -> argparse.ArgumentParser:
                     help="YAML of named override lists (default: configs/ablations.yaml)")
     ab.add_argument("--only", default=None, help="comma-separated ablation names to run")
     ab.add_argument("--resume", action="store_true", help="continue each ablation's run")
+    sw = sub.add_parser("sweep", help="planner (and other) settings on the same episodes, "
+                        "batched where they share an agent, with paired 95%% intervals")
+    sw.add_argument("spec", type=Path, metavar="SPEC.yaml",
+                    help="grid: {key: [values]} or points: [{key: value}, ...] "
+                         "(e.g. configs/sweeps/sigma_theta.yaml)")
+    _run_args(sw)
+    sw.set_defaults(out=Path("runs/sweep"))
+    sw.add_argument("--resume", action="store_true",
+                    help="continue the sweep in --out after a crash, a kill or Ctrl-C (or "
+                         "write its tables again)")
     sc = bench_sub.add_parser("scale", help="time to first episode, episodes per hour and "
                               "peak memory on 10 to 1,000 houses")
     sc.add_argument("--sources", default=",".join(bench_scale_sources()),
@@ -208,7 +218,8 @@ def _enable_compilation_cache() -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.command in ("eval", "ablate") or (args.command == "bench" and args.target == "eval"):
+    if args.command in ("eval", "ablate", "sweep") or (args.command == "bench"
+                                                      and args.target == "eval"):
         from mvpnav_jax import configure_host_devices
 
         try:  # the agent's per-episode kernels then use every core
@@ -217,7 +228,18 @@ def _run(args: argparse.Namespace) -> int:
             pass
         _enable_compilation_cache()
         cfg = _load_run_config(args)
-        if args.command == "eval":
+        if args.command == "sweep":
+            from eval.run.sweep import run_sweep
+            from eval.run.sweep_spec import load_spec
+
+            spec = load_spec(args.spec, cfg)  # a bad SPEC stops here, before anything runs
+            flags = {"scenes": args.scenes, "episodes": args.episodes, "seed": args.seed,
+                     "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db,
+                     "episodes_file": args.episodes_file}
+            base = [f"run.{k}={v}" for k, v in flags.items() if v is not None]
+            run_sweep(cfg, spec, resume=args.resume, base_overrides=base + list(args.overrides),
+                      config_file=args.config)
+        elif args.command == "eval":
             from eval.run.evaluate import print_results, run_eval
 
             summary = run_eval(cfg, resume=args.resume)

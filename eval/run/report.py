@@ -139,32 +139,62 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def ablation_table(results: Mapping[str, dict]) -> str:
+def ablation_table(results: Mapping[str, dict],
+                   records: Mapping[str, Sequence[dict]] | None = None) -> str:
     """Markdown in the form of the paper's Table "Ablation Results".
 
     Args:
       results: ablation name -> its summary (``summarize``). Rows follow ``ABLATION_ORDER``, then
         any other names in the mapping's order (``oracle_perception`` -> "oracle perception");
         names not present are skipped.
+      records: ablation name -> its per-episode records (the runs share their episodes); given,
+        SR, SPL and Soft-SPL get 95% bootstrap intervals, and two columns the paired difference
+        of each row's SR and SPL to the first row's, with its interval (``eval.run.stats``).
 
     Returns:
-      Columns Module | SR (%) | SPL (%) | Soft-SPL (%) | Episodes; the best SR and the best SPL
-      over the rows shown are bold (every row that ties).
+      Columns Module | SR (%) | SPL (%) | Soft-SPL (%) | Episodes (and, with ``records``, ΔSR
+      and ΔSPL against the first row); the best SR and the best SPL over the rows shown are bold
+      (every row that ties).
     """
+    from eval.run.stats import compare_runs
+
     labels = dict(ABLATION_ORDER)
     names = [n for n, _ in ABLATION_ORDER if n in results]
     names += [n for n in results if n not in labels]
     best = {m: max((results[n][m] for n in names if results[n][m] is not None), default=None)
             for m in ("success", "spl")}
+    stats = None
+    if records is not None and names:
+        stats = compare_runs({n: records[n] for n in names}, ("success", "spl", "soft_spl"))
+
+    def interval(ci) -> str:
+        return "" if ci is None else f" [{_pct(ci[0])}, {_pct(ci[1])}]"
 
     def cell(name: str, metric: str) -> str:
         v = results[name][metric]
         text = _pct(v)
-        return f"**{text}**" if metric in best and v is not None and v == best[metric] else text
+        text = f"**{text}**" if metric in best and v is not None and v == best[metric] else text
+        if stats is not None and v is not None:
+            text += interval(stats[name]["ci95"][metric])
+        return text
 
+    def diff(name: str, metric: str) -> str:
+        d = stats[name]["vs_first"].get(metric)
+        if d is None or d["diff"] is None:
+            return "-"
+        left = f" ({d['left_out']} left out)" if d["left_out"] else ""
+        return f"{100.0 * d['diff']:+.1f}{interval(d['ci95'])}{left}"
+
+    header = ["Module", "SR (%)", "SPL (%)", "Soft-SPL (%)", "Episodes"]
     rows = [[labels.get(n, n.replace("_", " ")), cell(n, "success"), cell(n, "spl"),
              cell(n, "soft_spl"), str(results[n]["num_episodes"])] for n in names]
-    return _md_table(["Module", "SR (%)", "SPL (%)", "Soft-SPL (%)", "Episodes"], rows)
+    if stats is None:
+        return _md_table(header, rows)
+    first = labels.get(names[0], names[0].replace("_", " "))
+    header += [f"ΔSR vs {first}", f"ΔSPL vs {first}"]
+    rows = [row + [diff(n, "success"), diff(n, "spl")] for row, n in zip(rows, names)]
+    return (_md_table(header, rows) + "\n\nMeans with 95% bootstrap intervals over the "
+            f"episodes; Δ: the row minus the first row ({first}), paired by episode.")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,6 +11,11 @@ jobs are finished, and the run's fingerprint) is checkpointed with orbax-checkpo
 ``checkpoint_every`` episodes and on Ctrl-C. A resumed run rereads both, drops a torn last line
 (a kill mid-write), skips every finished job and reruns the others from their start: an episode
 in flight at the kill is run again whole, which gives the result an uninterrupted run gives.
+
+Keys: a job is identified by ``job_key`` and a record by ``record_key``: "scene/episode" in an
+eval. A sweep's jobs carry the sweep point they run (``point``, an attribute of the job): the
+scheduler writes it into the job's record (a ``"point"`` field) and both keys become
+"point/scene/episode"; records without the field are an eval's, keyed as before.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ import numpy as np
 
 from eval.agent import BatchAgent, EpisodeOutcome
 
-__all__ = ["episode_seed", "RunFiles", "Scheduler", "ResumeError"]
+__all__ = ["episode_seed", "job_key", "record_key", "RunFiles", "Scheduler", "ResumeError"]
 
 
 class ResumeError(RuntimeError):
@@ -40,18 +45,40 @@ def episode_seed(run_seed: int, key: str) -> int:
     return zlib.crc32(f"{run_seed}:{key}".encode()) & 0x7FFFFFFF
 
 
+def job_key(job) -> str:
+    """A job's key in the run: ``job.key`` ("scene/episode"), prefixed by the job's sweep point
+    (``job.point``) when it has one."""
+    point = getattr(job, "point", None)
+    return job.key if point is None else f"{point}/{job.key}"
+
+
+def record_key(record: dict) -> str:
+    """A record's key in the run: "scene/episode", or "point/scene/episode" for a record of a
+    sweep (one with a ``"point"`` field)."""
+    key = f"{record['scene_id']}/{record['episode_id']}"
+    point = record.get("point")
+    return key if point is None else f"{point}/{key}"
+
+
+def _scene_key(record: dict) -> str:
+    """The key of a scene-level record: the scene, or "point/scene" in a sweep."""
+    point = record.get("point")
+    return record["scene_id"] if point is None else f"{point}/{record['scene_id']}"
+
+
 class RunFiles:
     """A run's folder: ``episodes.jsonl``, ``checkpoints/`` and ``samples/``.
 
     Args:
       out: the folder (created).
       fingerprint: a string naming the run (config and job list); a resumed folder must match.
+      records: the name of the records file (``mvpnav sweep``: ``sweep_episodes.jsonl``).
     """
 
-    def __init__(self, out: str | Path, fingerprint: str):
+    def __init__(self, out: str | Path, fingerprint: str, records: str = "episodes.jsonl"):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.records_path = self.out / "episodes.jsonl"
+        self.records_path = self.out / records
         self.samples = self.out / "samples"
         self.fingerprint = hashlib.sha256(fingerprint.encode()).hexdigest()[:16]
         self._manager = None
@@ -82,13 +109,15 @@ class RunFiles:
             f.flush()
             os.fsync(f.fileno())
 
-    def save_sample(self, outcome: EpisodeOutcome) -> None:
-        """The episode's path (and value layers, when kept) for the report's figures."""
+    def save_sample(self, outcome: EpisodeOutcome, key: str | None = None) -> None:
+        """The episode's path (and value layers, when kept) for the report's figures, under
+        ``key`` (default the job's ``job_key``)."""
         self.samples.mkdir(exist_ok=True)
         arrays = {"trajectory": outcome.trajectory}
         for k, v in (outcome.snapshot or {}).items():
             arrays[f"snapshot_{k}"] = np.asarray(v)
-        np.savez_compressed(self.sample_path(outcome.job.key), **arrays)
+        np.savez_compressed(self.sample_path(job_key(outcome.job) if key is None else key),
+                            **arrays)
 
     def sample_path(self, key: str) -> Path:
         """Where the sample of episode ``key`` goes."""
@@ -154,22 +183,28 @@ class Scheduler:
       agent: the batched agent.
       feed: the run's jobs, house by house (``eval.run.episode_feed.EpisodeFeed``): ``keys`` lists
         every planned episode, ``next()`` hands out the next job (None when none is left),
-        ``take_errors()`` the error records it found, ``done`` the keys it skips.
+        ``take_errors()`` the error records it found, ``done`` the keys it skips, ``recorded``
+        the scenes (``_scene_key``) whose scene-level error is on disk.
       files: the run's folder.
       checkpoint_every: finished episodes between checkpoints.
       sample: keys of the episodes whose path (and first value map) are kept for the report.
       on_record: called with each new record (the progress bar).
+      keys: every job key of the run, when the folder holds more than this feed's (a sweep runs
+        its groups one after another, each on its own agent and feed, into one folder); default
+        ``feed.keys``.
     """
 
     def __init__(self, agent: BatchAgent, feed, files: RunFiles, *,
                  checkpoint_every: int = 10, sample: Sequence[str] = (),
-                 on_record: Callable[[dict], None] | None = None):
+                 on_record: Callable[[dict], None] | None = None,
+                 keys: Sequence[str] | None = None):
         self.agent, self.feed, self.files = agent, feed, files
         self.checkpoint_every = checkpoint_every
         self.sample = set(sample)
         self.on_record = on_record or (lambda record: None)
-        self._index = {key: k for k, key in enumerate(feed.keys)}
-        self.finished = np.zeros(len(feed.keys), bool)
+        keys = list(feed.keys if keys is None else keys)
+        self._index = {key: k for k, key in enumerate(keys)}
+        self.finished = np.zeros(len(keys), bool)
         self.written = 0
         self.first_step: float | None = None  # time.time() when the first step returned
 
@@ -181,13 +216,13 @@ class Scheduler:
         kept = []
         for r in records:
             if r["episode_id"] == "-":  # a house that yielded no episode
-                self.feed.recorded.add(r["scene_id"])
+                self.feed.recorded.add(_scene_key(r))
                 kept.append(r)
                 continue
-            k = self._index.get(f"{r['scene_id']}/{r['episode_id']}")
+            k = self._index.get(record_key(r))
             if k is None:
-                raise ResumeError(f"{self.files.records_path}: episode {r['scene_id']}/"
-                                  f"{r['episode_id']} is not one of this run's")
+                raise ResumeError(f"{self.files.records_path}: episode {record_key(r)} is not "
+                                  "one of this run's")
             if not self.finished[k]:
                 self.finished[k] = True
                 kept.append(r)
@@ -212,7 +247,7 @@ class Scheduler:
                     job = self.feed.next()
                     if job is None:
                         break
-                    self.agent.start(slot, job, snapshot=job.key in self.sample)
+                    self.agent.start(slot, job, snapshot=job_key(job) in self.sample)
                 self._write_all(self.feed.take_errors())
                 if not self.agent.busy and self.feed.exhausted:
                     break
@@ -220,9 +255,9 @@ class Scheduler:
                 if self.first_step is None:
                     self.first_step = time.time()
                 for outcome in outcomes:
-                    if outcome.job.key in self.sample and outcome.record["error"] is None:
+                    if job_key(outcome.job) in self.sample and outcome.record["error"] is None:
                         self.files.save_sample(outcome)
-                self._write_all([o.record for o in outcomes])
+                self._write_all([_tagged(o) for o in outcomes])
         except KeyboardInterrupt:
             self.files.save_state(self.finished, self.written)
             raise
@@ -234,13 +269,19 @@ class Scheduler:
     def _write_all(self, records: list[dict]) -> None:
         for record in records:
             self.files.append(record)
-            k = self._index.get(f"{record['scene_id']}/{record['episode_id']}")
+            k = self._index.get(record_key(record))
             if k is not None:
                 self.finished[k] = True
             self.written += 1
             self.on_record(record)
             if self.written % self.checkpoint_every == 0:
                 self.files.save_state(self.finished, self.written)
+
+
+def _tagged(outcome: EpisodeOutcome) -> dict:
+    """The outcome's record, with its job's sweep point (``"point"``, first) if it has one."""
+    point = getattr(outcome.job, "point", None)
+    return outcome.record if point is None else {"point": point, **outcome.record}
 
 
 class _CtrlC:

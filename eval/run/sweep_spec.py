@@ -1,0 +1,284 @@
+"""The SPEC of ``mvpnav sweep``: which configs a sweep runs, read, validated and named.
+
+A SPEC is a YAML mapping with exactly one of:
+
+- ``grid``: config keys to lists of values; the points are their cartesian product, the first
+  key varying slowest (keys in file order)::
+
+    grid:
+      planner.sigma_theta_deg: [15, 30, 60]
+      planner.explore_weight: [0.25, 0.5]
+
+- ``points``: a list of override mappings, one per point (``{}`` is the base config; a nested
+  mapping ``{planner: {sigma_theta_deg: 15}}`` reads as its dotted keys)::
+
+    points:
+      - {}
+      - {planner.explore_weight: 0.0, planner.sigma_theta_deg: 5}
+
+(``search``, a sampler over ranges, is not implemented yet and is refused.) Every point becomes
+``key=value`` overrides of the base config and a name that is readable and filesystem-safe
+(``sigma_theta_deg=15,explore_weight=0.5``: the section dropped where the last part of the key is
+unambiguous among the swept keys; "base" for no overrides; unique). Every point is applied to
+the base config (``eval.run.config.apply_overrides``) before anything runs, so a bad key or value
+is a ``ConfigError`` naming the SPEC file and the key.
+
+Points that differ only in ``planner.*`` keys other than ``planner.window_radius`` share one agent
+and one batch (their ``PlannerParams`` travel in the jobs); a point that differs in anything else
+(the window radius fixes a compiled shape; protocol, perception, reasoning and agent keys set up
+the agent) runs in a group of its own, one group after another (``group_points``). ``run.*`` keys
+say what and where the sweep runs (the episodes, their seeds, the folder), the same for every
+point: they are set on the command line, not in a SPEC.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import re
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+from eval.run.config import ConfigError, EvalConfig, apply_overrides, config_to_dict
+
+__all__ = ["SweepPoint", "SweepSpec", "SweepGroup", "load_spec", "parse_spec", "group_points",
+           "SHARED_EXCEPT"]
+
+KINDS = ("grid", "points", "search")
+# planner keys that change the agent's compiled program: points differing in them do not share it
+SHARED_EXCEPT = ("planner.window_radius",)
+_MAX_NAME = 120
+_UNSAFE = re.compile(r"[^A-Za-z0-9._=,+-]")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPoint:
+    """One point: its name, its overrides (``key=value``, in SPEC order), the values they set
+    (key: value as the SPEC gives it) and the base config with them applied."""
+
+    name: str
+    overrides: tuple[str, ...]
+    values: dict
+    config: EvalConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A read SPEC: its file, kind ("grid" or "points"), the swept keys (file order), the points
+    (first is the reference of the paired differences) and the mapping as read."""
+
+    path: str
+    kind: str
+    keys: tuple[str, ...]
+    points: tuple[SweepPoint, ...]
+    raw: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepGroup:
+    """Points run on one agent in one batch; ``differs``: the keys (with this group's values)
+    that set it apart from the base config, beyond the planner values the jobs carry."""
+
+    index: int
+    points: tuple[SweepPoint, ...]
+    differs: dict
+
+    @property
+    def config(self) -> EvalConfig:
+        """The config the group's agent is built from (its first point's)."""
+        return self.points[0].config
+
+
+def _error(source: str, message: str) -> ConfigError:
+    return ConfigError(f"sweep spec {source}: {message}")
+
+
+def _value_text(value: Any) -> str:
+    """A value as the text of a ``key=value`` override (YAML that reads back as ``value``)."""
+    if isinstance(value, str):
+        try:
+            plain = yaml.safe_load(value) == value
+        except yaml.YAMLError:
+            plain = False
+        return value if plain and value.strip() == value and value else json.dumps(value)
+    return json.dumps(value)
+
+
+def _flatten(mapping: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in mapping.items():
+        key = f"{prefix}.{key}" if prefix else str(key)
+        if isinstance(value, dict):
+            out.update(_flatten(value, key))
+        else:
+            out[key] = value
+    return out
+
+
+def _name_value(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return "_".join(_name_value(v) for v in value)
+    if isinstance(value, bool) or value is None:
+        return json.dumps(value)
+    return str(value)
+
+
+def _names(points: Sequence[dict], keys: Sequence[str]) -> list[str]:
+    """Readable, filesystem-safe, unique names of the points (mappings of dotted keys)."""
+    leaves = [k.rsplit(".", 1)[-1] for k in keys]
+    short = {k: leaf if leaves.count(leaf) == 1 else k for k, leaf in zip(keys, leaves)}
+    names, seen = [], set()
+    for values in points:
+        name = ",".join(f"{short[k]}={_name_value(v)}" for k, v in values.items()) or "base"
+        name = _UNSAFE.sub("_", name)
+        if len(name) > _MAX_NAME:
+            digest = hashlib.sha1(name.encode()).hexdigest()[:8]
+            name = f"{name[:_MAX_NAME - 9]}~{digest}"
+        unique, n = name, 1
+        while unique in seen:
+            n += 1
+            unique = f"{name}~{n}"
+        seen.add(unique)
+        names.append(unique)
+    return names
+
+
+def _read(path: Path) -> dict:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"sweep spec {str(path)!r} not found") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = f", line {mark.line + 1}" if mark is not None else ""
+        raise _error(str(path), f"YAML syntax error{line}: "
+                                f"{getattr(e, 'problem', None) or e}") from None
+    if not isinstance(data, dict):
+        raise _error(str(path), "must be a mapping with one of grid, points (got "
+                                f"{type(data).__name__})")
+    return data
+
+
+def load_spec(path: str | Path, base: EvalConfig) -> SweepSpec:
+    """Read and validate the SPEC file ``path`` against the base config ``base``.
+
+    Raises:
+      ConfigError: a missing or malformed file, an unknown top-level key, ``search`` (not yet),
+        neither or both of grid and points, an empty list, a grid value that is not a list, a
+        point that is not a mapping, a ``run.*`` key, a bad key or value (named by
+        ``apply_overrides``), two points with the same config; each message names the file.
+    """
+    path = Path(path)
+    return parse_spec(_read(path), base, str(path))
+
+
+def parse_spec(data: dict, base: EvalConfig, source: str = "<spec>") -> SweepSpec:
+    """``load_spec`` of an already-read mapping; ``source`` names it in errors."""
+    unknown = [k for k in data if k not in KINDS]
+    if unknown:
+        raise _error(source, f"unknown key {unknown[0]!r}; a spec holds one of "
+                             f"{', '.join(KINDS)}")
+    if "search" in data:
+        raise _error(source, "'search' (a sampler over ranges) is not yet supported; give a "
+                             "'grid' or a list of 'points'")
+    given = [k for k in ("grid", "points") if k in data]
+    if len(given) != 1:
+        raise _error(source, "needs exactly one of 'grid' and 'points'"
+                     + (f", got both" if given else ""))
+    kind = given[0]
+    points = _grid(data["grid"], source) if kind == "grid" else _points(data["points"], source)
+    keys = list(dict.fromkeys(k for p in points for k in p))
+    for key in keys:
+        if key.split(".")[0] == "run":
+            raise _error(source, f"{kind} key {key!r}: run.* keys say which episodes run, with "
+                                 "which seeds and where, the same for every point; set them on "
+                                 "the command line (or in --config)")
+    configs = []
+    for n, values in enumerate(points):
+        overrides = [f"{k}={_value_text(v)}" for k, v in values.items()]
+        where = (f"grid point {n + 1} ({', '.join(overrides)})" if kind == "grid"
+                 else f"points[{n}]")
+        try:
+            configs.append((apply_overrides(base, overrides), overrides))
+        except ConfigError as e:
+            raise _error(source, f"{where}: {e}") from None
+    seen: dict[str, int] = {}
+    for n, (cfg, _) in enumerate(configs):
+        text = json.dumps(config_to_dict(cfg), sort_keys=True)
+        if text in seen:
+            raise _error(source, f"{kind}: points {seen[text] + 1} and {n + 1} give the same "
+                                 f"config ({_describe(points[seen[text]])} and "
+                                 f"{_describe(points[n])}); each point must differ")
+        seen[text] = n
+    names = _names(points, keys)
+    return SweepSpec(source, kind, tuple(keys),
+                     tuple(SweepPoint(name, tuple(ov), dict(values), cfg)
+                           for name, values, (cfg, ov) in zip(names, points, configs)),
+                     dict(data))
+
+
+def _describe(values: dict) -> str:
+    return "{" + ", ".join(f"{k}: {_value_text(v)}" for k, v in values.items()) + "}"
+
+
+def _grid(grid, source: str) -> list[dict]:
+    if not isinstance(grid, dict):
+        raise _error(source, f"grid must be a mapping of config keys to lists of values, got "
+                             f"{type(grid).__name__}")
+    if not grid:
+        raise _error(source, "grid is empty; give at least one key and its values")
+    for key, values in grid.items():
+        if not isinstance(values, list):
+            raise _error(source, f"grid key {key!r}: expected a list of values, got "
+                                 f"{values!r}")
+        if not values:
+            raise _error(source, f"grid key {key!r}: the list of values is empty")
+    keys = [str(k) for k in grid]
+    return [dict(zip(keys, combo)) for combo in itertools.product(*grid.values())]
+
+
+def _points(points, source: str) -> list[dict]:
+    if not isinstance(points, list):
+        raise _error(source, f"points must be a list of override mappings, got "
+                             f"{type(points).__name__}")
+    if not points:
+        raise _error(source, "points is empty; give at least one mapping ({} for the base "
+                             "config)")
+    out = []
+    for n, point in enumerate(points):
+        if point is None:
+            point = {}
+        if not isinstance(point, dict):
+            raise _error(source, f"points[{n}]: expected a mapping of config keys to values, "
+                                 f"got {point!r}")
+        out.append(_flatten(point))
+    return out
+
+
+def _group_key(cfg: EvalConfig) -> dict:
+    """What a group's points share: the config less the planner values jobs carry."""
+    d = config_to_dict(cfg)
+    shared = {k.split(".", 1)[1] for k in SHARED_EXCEPT}
+    d["planner"] = {k: v for k, v in d["planner"].items() if k in shared}
+    return _flatten(d)
+
+
+def group_points(spec: SweepSpec, base: EvalConfig) -> list[SweepGroup]:
+    """The points in groups that share an agent, in order of their first point; each group's
+    ``differs`` names the keys (and values) that set it apart from the base config."""
+    base_key = _group_key(base)
+    buckets: dict[str, list[SweepPoint]] = {}
+    keys: dict[str, dict] = {}
+    for point in spec.points:
+        key = _group_key(point.config)
+        text = json.dumps(key, sort_keys=True)
+        buckets.setdefault(text, []).append(point)
+        keys[text] = key
+    return [SweepGroup(n, tuple(members),
+                       {k: v for k, v in keys[text].items() if base_key.get(k) != v})
+            for n, (text, members) in enumerate(buckets.items())]
