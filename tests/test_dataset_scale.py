@@ -133,6 +133,11 @@ def test_an_episode_file_runs_exactly_the_sampled_episodes(tmp_path):
     assert _metrics(from_file, sampled) == _metrics(sampled, sampled)
     assert "not in --scenes" in from_file["elsewhere/9"]["error"]
     assert "not navigable" in from_file["procedural_3/7"]["error"]
+    # a resume keeps the error records of houses outside --scenes, and writes none twice
+    assert cli.main(["eval", *run, "--episodes-file", str(episodes), "--out",
+                     str(tmp_path / "file"), "--resume"]) == 0
+    lines = (tmp_path / "file" / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == len(from_file) == 5
     assert cli.main(["eval", *run, "--episodes", "3", "--episodes-file", str(episodes),
                      "--out", str(tmp_path / "both")]) == 2
 

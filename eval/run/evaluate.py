@@ -105,11 +105,11 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
     agent = BatchAgent(settings, geometry, segmentation, reasoner, run.batch_size)
     feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg),
                        prefetch=run.prefetch)
-    files = RunFiles(out, _fingerprint(cfg, feed.keys + [f"{e['scene_id']}/{e['episode_id']}"
-                                                         for e in errors]))
+    keys = feed.keys + [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
+    files = RunFiles(out, _fingerprint(cfg, keys))
     sample = feed.keys[:cfg.agent.trajectory_samples]
     scheduler = Scheduler(agent, feed, files, checkpoint_every=run.checkpoint_every,
-                          sample=sample)
+                          sample=sample, keys=keys)
     kept = scheduler.restore() if resume else []
     have = {(r["scene_id"], r["episode_id"]) for r in kept}
     for e in errors:
