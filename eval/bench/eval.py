@@ -29,7 +29,6 @@ from eval.bench.stamp import write_result
 from eval.run.config import EvalConfig, backend_specs, protocol_of
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
 from eval.run.evaluate import make_reasoner_from_config, plan_run, settings_from_config
-from eval.world.scene_catalog import open_catalog
 from eval.run.scheduler import RunFiles, Scheduler
 
 __all__ = ["run"]
@@ -76,8 +75,7 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
     if repeats < 1:
         raise ValueError(f"bench eval: repeats must be at least 1, got {repeats}")
     r = cfg.run
-    catalog = open_catalog(r.scenes, asset_db=r.asset_db, num_scenes=r.num_scenes, seed=r.seed)
-    plans, _ = plan_run(catalog, cfg)
+    catalog, plans, _ = plan_run(cfg)
     jobs = ordered_keys(plans)
     settings = settings_from_config(cfg)
     batched = _agent(cfg, r.batch_size, settings)

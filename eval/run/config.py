@@ -52,7 +52,7 @@ __all__ = [
     "PlannerConfig", "PerceptionConfig", "SimulatedConfig", "ReasoningConfig", "ChatConfig",
     "AgentConfig", "RunConfig", "load_config", "apply_overrides", "config_to_dict",
     "protocol_of", "planner_params", "simulated_perception_config", "backend_specs",
-    "load_ablations",
+    "load_ablations", "read_yaml",
 ]
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
@@ -468,18 +468,24 @@ def _validate(cfg: EvalConfig) -> EvalConfig:
 # ---------------------------------------------------------------------------------------------
 # Files, composition and overrides.
 
-def _read_yaml(path: Path) -> dict:
+def read_yaml(path: Path, kind: str = "config file"):
+    """The YAML document in ``path``; a ``ConfigError`` naming the ``kind`` of file when it is
+    missing, or its line when it is not YAML."""
     try:
-        text = path.read_text()
+        text = Path(path).read_text()
     except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} not found") from None
+        raise ConfigError(f"{kind} {str(path)!r} not found") from None
     try:
-        data = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         line = f", line {mark.line + 1}" if mark is not None else ""
         problem = getattr(e, "problem", None) or str(e)
-        raise ConfigError(f"YAML syntax error in {path}{line}: {problem}") from None
+        raise ConfigError(f"YAML syntax error in {kind} {path}{line}: {problem}") from None
+
+
+def _read_yaml(path: Path) -> dict:
+    data = read_yaml(path)
     if data is None:
         return {}
     if not isinstance(data, dict):

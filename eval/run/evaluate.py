@@ -26,7 +26,7 @@ from eval.world.habitat_io import read_episodes
 from eval.run.progress import Progress
 from eval.run.report import (plot_per_category, plot_trajectories, plot_value_layers, results_table,
                          summarize, trajectory_sample, write_report, write_summary)
-from eval.world.scene_catalog import open_catalog
+from eval.world.scene_catalog import SceneCatalog, open_catalog
 from eval.run.scheduler import RunFiles, Scheduler
 
 __all__ = ["settings_from_config", "make_reasoner_from_config", "plan_run", "run_eval"]
@@ -58,14 +58,26 @@ def make_reasoner_from_config(cfg: EvalConfig):
     return make_reasoner(name, judge=judge)
 
 
-def plan_run(catalog, cfg: EvalConfig) -> tuple[list[HousePlan], list[dict]]:
-    """What each house of ``catalog`` runs: ``run.episodes`` sampled episodes spread over the
-    houses (``plan_sampled``), or the episodes of ``run.episodes_file``; and an error record for
-    each file episode whose house is not in the catalog."""
-    if cfg.run.episodes_file is None:
-        return plan_sampled(catalog.names(), cfg.run.episodes), []
-    episodes = read_episodes(cfg.run.episodes_file)
-    return plan_from_file(catalog.names(), episodes)
+def plan_run(cfg: EvalConfig) -> tuple[SceneCatalog, list[HousePlan], list[dict]]:
+    """The run's houses (``run.scenes``, opened lazily) and what each runs: ``run.episodes``
+    sampled episodes spread over the houses (``plan_sampled``), or the episodes of
+    ``run.episodes_file``; and an error record for each file episode whose house is not in the
+    catalog.
+
+    Raises:
+      ValueError: no house has an episode to run.
+    """
+    run = cfg.run
+    catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
+                           seed=run.seed)
+    if run.episodes_file is None:
+        plans, errors = plan_sampled(catalog.names(), run.episodes), []
+    else:
+        plans, errors = plan_from_file(catalog.names(), read_episodes(run.episodes_file))
+    if not plans:
+        raise ValueError(f"no episode to run from --scenes {run.scenes!r}"
+                         + "".join(f"; {e['error']}" for e in errors[:3]))
+    return catalog, plans, errors
 
 
 def _fingerprint(cfg: EvalConfig, keys) -> str:
@@ -93,12 +105,7 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
                               "continue it or choose another --out")
     run = cfg.run
     started = time.perf_counter()
-    catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
-                           seed=run.seed)
-    plans, errors = plan_run(catalog, cfg)
-    if not plans:
-        raise ValueError(f"no episode to run from --scenes {run.scenes!r}"
-                         + "".join(f"; {e['error']}" for e in errors[:3]))
+    catalog, plans, errors = plan_run(cfg)
     geometry, segmentation = make_backends(backend_specs(cfg))
     reasoner = make_reasoner_from_config(cfg)
     settings = settings_from_config(cfg)

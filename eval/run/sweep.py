@@ -179,7 +179,6 @@ def run_sweep(cfg: EvalConfig, spec: SweepSpec | str | Path, *, resume: bool = F
 
     from eval.run.config import backend_specs
     from eval.run.evaluate import make_reasoner_from_config, plan_run, settings_from_config
-    from eval.world.scene_catalog import open_catalog
 
     if not isinstance(spec, SweepSpec):
         spec = load_spec(spec, cfg)
@@ -198,12 +197,7 @@ def run_sweep(cfg: EvalConfig, spec: SweepSpec | str | Path, *, resume: bool = F
     for group in groups:
         print("  " + _describe_group(group), file=log)
     log.flush()
-    catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
-                           seed=run.seed)
-    plans, errors = plan_run(catalog, cfg)
-    if not plans:
-        raise ValueError(f"no episode to run from --scenes {run.scenes!r}"
-                         + "".join(f"; {e['error']}" for e in errors[:3]))
+    catalog, plans, errors = plan_run(cfg)
     error_keys = [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
     episodes = ordered_keys(plans) + error_keys
     keys = [f"{p.name}/{key}" for g in groups for key in episodes for p in g.points]

@@ -42,7 +42,7 @@ from typing import Any, Sequence
 
 import yaml
 
-from eval.run.config import ConfigError, EvalConfig, apply_overrides, config_to_dict
+from eval.run.config import ConfigError, EvalConfig, apply_overrides, config_to_dict, read_yaml
 
 __all__ = ["SweepPoint", "SweepSpec", "SweepGroup", "load_spec", "parse_spec", "group_points",
            "SHARED_EXCEPT"]
@@ -147,17 +147,7 @@ def _names(points: Sequence[dict], keys: Sequence[str]) -> list[str]:
 
 
 def _read(path: Path) -> dict:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"sweep spec {str(path)!r} not found") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        line = f", line {mark.line + 1}" if mark is not None else ""
-        raise _error(str(path), f"YAML syntax error{line}: "
-                                f"{getattr(e, 'problem', None) or e}") from None
+    data = read_yaml(path, "sweep spec")
     if not isinstance(data, dict):
         raise _error(str(path), "must be a mapping with one of grid, points (got "
                                 f"{type(data).__name__})")
