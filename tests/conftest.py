@@ -55,3 +55,21 @@ def synthetic_maps() -> list[PlannerMap]:
 
     return [planner_map(generate_house(seed, num_rooms=6).centred((480, 480)), seen_radius=5.0,
                         seed=seed) for seed in (1, 2)]
+
+
+def start_until_first_record(command: list[str], records: Path, **popen):
+    """Start ``command`` (a run writing ``records``, a jsonl file) in a subprocess from the
+    repository root; return the process once its first record is written (asserting it is
+    still running, so a signal sent now lands mid-run)."""
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(command, cwd=Path(__file__).resolve().parents[1],
+                            stdout=subprocess.DEVNULL, **popen)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if records.exists() and records.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, f"{' '.join(command[2:4])} ended before its first record"
+    return proc

@@ -17,7 +17,7 @@ from eval.agent import BatchAgent
 from eval.run.config import load_config
 from eval.run.evaluate import run_eval
 
-from .conftest import PROCTHOR, procthor_available
+from .conftest import PROCTHOR, procthor_available, start_until_first_record
 
 REPO = Path(__file__).resolve().parents[1]
 # a short run: two houses, episodes cut at 40 steps
@@ -87,15 +87,7 @@ def _run_until_first_record(out: Path, **popen):
     lands between two of them."""
     command = [sys.executable, "-m", "eval.run.cli", "eval", "--out", str(out), "--batch-size", "1",
                *QUICK, "run.episodes=4"]
-    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, **popen)
-    records = out / "episodes.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if records.exists() and records.read_text().count("\n") >= 1:
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, "the run ended before the signal"
-    return command, proc
+    return command, start_until_first_record(command, out / "episodes.jsonl", **popen)
 
 
 def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):

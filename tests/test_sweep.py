@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,6 +16,7 @@ from eval.run.evaluate import run_eval
 from eval.run.sweep import PointFeed, write_outputs
 from eval.run.sweep_spec import _names, group_points, load_spec, parse_spec
 
+from .conftest import start_until_first_record
 from .test_eval_run import QUICK, _by_key, _records
 
 REPO = Path(__file__).resolve().parents[1]
@@ -214,15 +214,9 @@ def test_a_sweep_killed_and_resumed_runs_every_point_once_and_its_base_point_equ
     spec = _spec(tmp_path, SPEC)
     out = tmp_path / "sweep"
     command = _sweep_command(spec, out)
-    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
     records = out / "sweep_episodes.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if records.exists() and records.read_text().count("\n") >= 1:
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, "the sweep ended before the kill"
+    proc = start_until_first_record(command, records, stderr=subprocess.DEVNULL,
+                                    start_new_session=True)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done = records.read_text().count("\n")
