@@ -26,6 +26,35 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 PROCTHOR = SHARED / "scenes" / "procthor"
 
 
+# a short run: two houses, episodes cut at 40 steps
+QUICK = ["run.num_scenes=2", "run.episodes=3", "protocol.max_steps=40", "agent.trajectory_samples=1",
+         "run.checkpoint_every=1"]
+# two houses, an episode each, 40 steps (the sweeps' base config)
+TINY = [q for q in QUICK if not q.startswith("run.episodes")] + ["run.episodes=2"]
+
+
+@pytest.fixture(scope="session")
+def sequential(tmp_path_factory):
+    """The quick run one episode at a time (its folder, samples included)."""
+    from eval.run.config import load_config
+    from eval.run.evaluate import run_eval
+
+    out = tmp_path_factory.mktemp("b1")
+    run_eval(load_config(None, QUICK + ["run.batch_size=1", f"run.out={out}"]), progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def plain_eval(tmp_path_factory):
+    """``mvpnav eval`` of the sweeps' base config (``TINY``)."""
+    from eval.run.config import load_config
+    from eval.run.evaluate import run_eval
+
+    out = tmp_path_factory.mktemp("eval")
+    run_eval(load_config(None, TINY + [f"run.out={out}"]), progress=False)
+    return out
+
+
 def procthor_available() -> bool:
     return (PROCTHOR / "asset-database.json").exists()
 
@@ -73,3 +102,23 @@ def start_until_first_record(command: list[str], records: Path, **popen):
         time.sleep(0.2)
     assert proc.poll() is None, f"{' '.join(command[2:4])} ended before its first record"
     return proc
+
+
+def killed_and_resumed(command: list[str], records: Path, jobs: int):
+    """Run ``command`` (a sweep of ``jobs`` episodes writing ``records``), SIGKILL its process
+    group after its first record, then run it again with ``--resume``: returns the records the
+    killed run had written and the finished resume (``subprocess.CompletedProcess``)."""
+    import os
+    import signal
+    import subprocess
+
+    proc = start_until_first_record(command, records, stderr=subprocess.DEVNULL,
+                                    start_new_session=True)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = records.read_text().count("\n")
+    assert 1 <= done < jobs
+    again = subprocess.run(command + ["--resume"], cwd=Path(__file__).resolve().parents[1],
+                           capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    return done, again

@@ -17,12 +17,9 @@ from eval.agent import BatchAgent
 from eval.run.config import load_config
 from eval.run.evaluate import run_eval
 
-from .conftest import PROCTHOR, procthor_available, start_until_first_record
+from .conftest import PROCTHOR, QUICK, procthor_available, start_until_first_record
 
 REPO = Path(__file__).resolve().parents[1]
-# a short run: two houses, episodes cut at 40 steps
-QUICK = ["run.num_scenes=2", "run.episodes=3", "protocol.max_steps=40", "agent.trajectory_samples=1",
-         "run.checkpoint_every=1"]
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "path_length",
            "collisions", "stop_reason", "stages")
 
@@ -33,14 +30,6 @@ def _by_key(records):
 
 def _records(out: Path):
     return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-
-
-@pytest.fixture(scope="module")
-def sequential(tmp_path_factory):
-    """The quick run one episode at a time."""
-    out = tmp_path_factory.mktemp("b1")
-    run_eval(load_config(None, QUICK + ["run.batch_size=1", f"run.out={out}"]), progress=False)
-    return out
 
 
 def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_path, monkeypatch):

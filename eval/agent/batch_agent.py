@@ -58,6 +58,7 @@ from perception.stage import StageBuffer
 
 from .mapping import approach_point, entity_view, frontier_sectors, target_gap, wrap
 from .planning import CROP_STEP, Planner, disc_window
+from .recorded_stage import stage_arrays
 from .settings import AgentSettings
 
 __all__ = ["EpisodeJob", "EpisodeOutcome", "BatchAgent", "SCAN", "NAVIGATE", "JUDGE", "RECOVER"]
@@ -752,13 +753,16 @@ class BatchAgent:
         return GoalSpec(goal=s.job.episode.object_category, main=s.main, sub=s.sub)
 
     def _snapshot(self, b, k, entities, pose, heading, explore, goal, use_goal) -> dict:
-        """The value layers of slot ``b``'s first decision, for the report's figure."""
+        """The value layers of slot ``b``'s first decision, for the report's figure, and the
+        stage's inputs (``recorded_stage.stage_arrays``)."""
         one = jax.tree_util.tree_map(lambda x: x[k], entities)
-        plan = self.planner.layers(*self._maps(b, "obstacle", "unknown"), one, pose, heading,
-                                   explore, goal, use_goal,
-                                   jax.tree_util.tree_map(lambda x: x[b], self.params))
+        maps = self._maps(b, "obstacle", "unknown")
+        params = jax.tree_util.tree_map(lambda x: x[b], self.params)
+        plan = self.planner.layers(*maps, one, pose, heading, explore, goal, use_goal, params)
         layers = {name: np.asarray(v) for name, v in plan.layers._asdict().items()}
-        return {**layers, "pose": pose.copy(), "goal": np.asarray(plan.goal),
+        # the stage's inputs too, to plan it again (eval.agent.recorded_stage)
+        stage = stage_arrays(*maps, one, pose, heading, explore, goal, use_goal, params)
+        return {**layers, **stage, "pose": pose.copy(), "goal": np.asarray(plan.goal),
                 "origin": np.zeros(2, np.float32), "cell_size": self.cell,
                 "title": f"{self.slots[b].job.key}: {self.slots[b].job.episode.object_category}"}
 
