@@ -92,14 +92,22 @@ SCALE = {"stamp": STAMP, "rows": [_scale_row("procedural:10", "cold", 1000.0),
                                   _scale_row("procedural:10", "warm", 1100.0),
                                   _scale_row("procedural:100", "cold", 1200.0),
                                   _scale_row("procedural:100", "warm", 990.0)]}
+SWEEP = {"stamp": STAMP, "spec": "configs/sweeps/sigma_theta.yaml", "points": 3, "groups": 1,
+         "episodes_per_point": 8, "batch_size": 8, "seed": 0, "repeats": 2, "overrides": [],
+         "rows": [{"run": "eval", "episodes": 24, "wall_s": 180.0, "walls_s": [186.0, 174.0],
+                   "episodes_per_hour": 480.0},
+                  {"run": "sweep", "episodes": 24, "wall_s": 150.0, "walls_s": [152.0, 148.0],
+                   "episodes_per_hour": 576.0}],
+         "ratio": 1.2}
 RESULTS = {"kernels": KERNELS, "sim": SIM, "perception": PERCEPTION, "eval": EVAL,
-           "scale": SCALE}
+           "scale": SCALE, "sweep": SWEEP}
 
 
 def _write_results(folder: Path, names=report.BENCHMARKS) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     for name in names:
-        path = folder / "scale" / "scale.json" if name == "scale" else folder / f"{name}.json"
+        path = (folder / name / f"{name}.json" if name in ("scale", "sweep")
+                else folder / f"{name}.json")
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(RESULTS[name], indent=2))
     return folder
@@ -134,6 +142,43 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
            "1314 / 1326 / 1338 / 1355 | 40 / 80 / 120 / 151 | 3 |" in sc
     assert "| procedural:100 | 100 (10) | warm | 10.0 | 39.5 | 990 | 0.90x |" in sc
     assert "| procedural:10 | 10 (10) | warm | 10.0 | 39.5 | 1100 | 1.00x |" in sc
+    sw = rendered["sweep"]
+    assert "| `mvpnav eval`, 24 episodes | 24 | 180 | 480 |" in sw
+    assert "| `mvpnav sweep`, 3 points x 8 episodes (1 group) | 24 | 150 | 576 |" in sw
+    assert "sweep / eval: 1.20x (medians of 2; SPEC configs/sweeps/sigma_theta.yaml" in sw
+
+
+def test_bench_sweep_alternates_the_runs_and_reports_medians_and_their_ratio(tmp_path,
+                                                                           monkeypatch):
+    """bench sweep, its subprocesses replaced: which runs in which order, the medians, the
+    ratio of the sweep's rate to the eval's, and the SPEC named from the repository."""
+    from eval.bench import sweep as bench_sweep
+    from eval.run.config import CONFIG_DIR
+
+    ran, walls = [], iter([30.0, 180.0, 150.0, 160.0, 200.0])  # warm-up, then the runs
+
+    def timed(command, env):
+        what = command[3]
+        out = Path(command[command.index("--out") + 1])
+        ran.append("warm-up" if out.name == "warm-up" else what)
+        assert env["MVPNAV_JAX_CACHE"] == str(tmp_path / "xla")
+        out.mkdir(parents=True, exist_ok=True)
+        name, run = ("sweep.json", {"run": {"episodes_run": 24}}) if what == "sweep" else (
+            "summary.json", {"run": {"episodes_run": int(command[command.index("--episodes")
+                                                                 + 1])}})
+        (out / name).write_text(json.dumps(run))
+        return next(walls)
+
+    monkeypatch.setattr(bench_sweep, "_timed", timed)
+    result = bench_sweep.run(CONFIG_DIR / "sweeps" / "sigma_theta.yaml", episodes=8,
+                             out=tmp_path, repeats=2)
+    assert ran == ["warm-up", "eval", "sweep", "sweep", "eval"]
+    rows = {r["run"]: r for r in result["rows"]}
+    assert rows["eval"]["walls_s"] == [180.0, 200.0] and rows["eval"]["wall_s"] == 190.0
+    assert rows["sweep"]["walls_s"] == [150.0, 160.0] and rows["sweep"]["wall_s"] == 155.0
+    assert result["ratio"] == pytest.approx((24 / 155.0) / (24 / 190.0))
+    assert result["spec"] == "configs/sweeps/sigma_theta.yaml" and result["points"] == 3
+    assert json.loads((tmp_path / "sweep.json").read_text())["ratio"] == result["ratio"]
 
 
 def test_the_benchmarks_print_the_tables_the_report_draws(tmp_path, monkeypatch, capsys):

@@ -1,9 +1,6 @@
 """``mvpnav sweep``: the SPEC and its errors, groups, the per-point feed, and a sweep killed and
 resumed whose base point equals a plain ``mvpnav eval`` bit for bit."""
 import json
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -12,16 +9,14 @@ import yaml
 
 from eval.run import cli
 from eval.run.config import CONFIG_DIR, ConfigError, EvalConfig, load_config
-from eval.run.evaluate import run_eval
 from eval.run.sweep import PointFeed, write_outputs
 from eval.run.sweep_spec import _names, group_points, load_spec, parse_spec
 
-from .conftest import start_until_first_record
-from .test_eval_run import QUICK, _by_key, _records
+from .conftest import TINY, killed_and_resumed
+from .test_eval_run import _by_key, _records
 
 REPO = Path(__file__).resolve().parents[1]
-# two houses, an episode each, 40 steps: six jobs over the three points below
-TINY = [q for q in QUICK if not q.startswith("run.episodes")] + ["run.episodes=2"]
+# TINY: two houses, an episode each, 40 steps: six jobs over the three points below
 SPEC = {"points": [{},  # the base config
                    {"planner.explore_weight": 0, "planner.sigma_theta_deg": 5},
                    {"planner": {"window_radius": 2.0}}]}
@@ -64,9 +59,8 @@ def test_a_grid_is_the_cartesian_product_in_file_order_with_readable_names(tmp_p
 
 @pytest.mark.parametrize("data, named", [
     ({"grid": {"planner.sigma_theta_deg": [15]}, "extra": 1}, "unknown key 'extra'"),
-    ({"search": {"planner.sigma_theta_deg": {"low": 5, "high": 60}}}, "'search'"),
-    ({}, "exactly one of 'grid' and 'points'"),
-    ({"grid": {"planner.sigma_theta_deg": [15]}, "points": [{}]}, "got both"),
+    ({}, "exactly one of 'grid', 'points' and 'search'"),
+    ({"grid": {"planner.sigma_theta_deg": [15]}, "points": [{}]}, "got grid and points"),
     ({"grid": {}}, "grid is empty"),
     ({"grid": {"planner.sigma_theta_deg": []}}, "grid key 'planner.sigma_theta_deg': the list"),
     ({"grid": {"planner.sigma_theta_deg": 15}}, "grid key 'planner.sigma_theta_deg': expected a "
@@ -105,7 +99,7 @@ def test_points_share_an_agent_unless_they_change_what_it_compiles_or_is():
                                   {"planner.window_radius": 2.0},
                                   {"planner.window_radius": 2.0, "planner.k_unknown": 1.0},
                                   {"protocol.max_steps": 40}, {"agent.llm_rating": False}]}, base)
-    groups = group_points(spec, base)
+    groups = group_points(spec.points, base)
     assert [[p.name for p in g.points] for g in groups] == [
         ["base", "sigma_theta_deg=5"], ["window_radius=2.0", "window_radius=2.0,k_unknown=1.0"],
         ["max_steps=40"], ["llm_rating=false"]]
@@ -158,7 +152,7 @@ def test_a_two_key_grid_gets_its_table_plots_heat_map_and_best_config(tmp_path):
     base = load_config(None, [f"run.out={tmp_path}"])
     spec = parse_spec({"grid": {"planner.sigma_theta_deg": [15, 30],
                                 "agent.llm_rating": [True, False]}}, base, "grid.yaml")
-    groups = group_points(spec, base)
+    groups = group_points(spec.points, base)
     assert [len(g.points) for g in groups] == [2, 2]  # llm_rating sets up the reasoner
     spl = {"sigma_theta_deg=15,llm_rating=true": 0.2, "sigma_theta_deg=15,llm_rating=false": 0.1,
            "sigma_theta_deg=30,llm_rating=true": 0.4, "sigma_theta_deg=30,llm_rating=false": 0.3}
@@ -196,13 +190,6 @@ def test_a_two_key_grid_gets_its_table_plots_heat_map_and_best_config(tmp_path):
 
 # ------------------------------------------------------------------------------- a run
 
-@pytest.fixture(scope="module")
-def plain_eval(tmp_path_factory):
-    """``mvpnav eval`` of the base config."""
-    out = tmp_path_factory.mktemp("eval")
-    run_eval(load_config(None, TINY + [f"run.out={out}"]), progress=False)
-    return out
-
 
 def _sweep_command(spec: Path, out: Path):
     return [sys.executable, "-m", "eval.run.cli", "sweep", str(spec), "--out", str(out),
@@ -215,15 +202,7 @@ def test_a_sweep_killed_and_resumed_runs_every_point_once_and_its_base_point_equ
     out = tmp_path / "sweep"
     command = _sweep_command(spec, out)
     records = out / "sweep_episodes.jsonl"
-    proc = start_until_first_record(command, records, stderr=subprocess.DEVNULL,
-                                    start_new_session=True)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    done = records.read_text().count("\n")
-    assert 1 <= done < 6
-    again = subprocess.run(command + ["--resume"], cwd=REPO, capture_output=True, text=True,
-                           timeout=600)
-    assert again.returncode == 0, again.stderr[-2000:]
+    done, again = killed_and_resumed(command, records, 6)
     # which groups run and why, then the rate over the whole sweep
     assert "group 2: 1 point on its own agent (differs from the base config in " \
            "planner.window_radius=2.0)" in again.stdout

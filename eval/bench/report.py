@@ -22,10 +22,10 @@ from pathlib import Path
 from eval.bench.stamp import describe
 
 __all__ = ["BENCHMARKS", "TABLES", "ReportError", "kernels_table", "sim_table",
-           "perception_table", "eval_table", "scale_table", "result_path", "load", "render",
+           "perception_table", "eval_table", "scale_table", "sweep_table", "result_path", "load", "render",
            "splice", "main"]
 
-BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale")
+BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "sweep")
 
 
 class ReportError(ValueError):
@@ -139,18 +139,33 @@ def scale_table(result: dict | list) -> str:
     return "\n".join(lines)
 
 
+def sweep_table(result: dict) -> str:
+    """A sweep of K points x E episodes against one eval of K x E: medians and the ratio."""
+    k, e = result["points"], result["episodes_per_point"]
+    what = {"eval": f"`mvpnav eval`, {k * e} episodes",
+            "sweep": f"`mvpnav sweep`, {k} points x {e} episodes ({result['groups']} "
+                     f"group{'s' if result['groups'] != 1 else ''})"}
+    lines = ["| run | episodes | wall time (s) | episodes per hour |", "|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {what[r['run']]} | {r['episodes']} | {r['wall_s']:.0f} | "
+                     f"{r['episodes_per_hour']:.0f} |")
+    lines += ["", f"sweep / eval: {result['ratio']:.2f}x (medians of {result['repeats']}; "
+                  f"SPEC {result['spec']}, batch {result['batch_size']})"]
+    return "\n".join(lines)
+
+
 TABLES = {"kernels": kernels_table, "sim": sim_table, "perception": perception_table,
-          "eval": eval_table, "scale": scale_table}
+          "eval": eval_table, "scale": scale_table, "sweep": sweep_table}
 
 
 # --- results ----------------------------------------------------------------------------------
 
 def result_path(results: Path, name: str) -> Path | None:
-    """Where ``name``'s JSON lies in ``results`` (scale: scale/scale.json, else scale.json);
-    None when it is not there."""
+    """Where ``name``'s JSON lies in ``results`` (scale and sweep: NAME/NAME.json, else
+    NAME.json); None when it is not there."""
     results = Path(results)
-    candidates = ([results / "scale" / "scale.json", results / "scale.json"] if name == "scale"
-                  else [results / f"{name}.json"])
+    candidates = ([results / name / f"{name}.json", results / f"{name}.json"]
+                  if name in ("scale", "sweep") else [results / f"{name}.json"])
     return next((p for p in candidates if p.is_file()), None)
 
 

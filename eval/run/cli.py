@@ -103,8 +103,9 @@ def _parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="planner (and other) settings on the same episodes, "
                         "batched where they share an agent, with paired 95%% intervals")
     sw.add_argument("spec", type=Path, metavar="SPEC.yaml",
-                    help="grid: {key: [values]} or points: [{key: value}, ...] "
-                         "(e.g. configs/sweeps/sigma_theta.yaml)")
+                    help="grid: {key: [values]}, points: [{key: value}, ...] or search: "
+                         "{space: {key: {low, high} | [choices]}, trials: N} (an optuna study; "
+                         "e.g. configs/sweeps/sigma_theta.yaml, configs/sweeps/search.yaml)")
     _run_args(sw)
     sw.set_defaults(out=Path("runs/sweep"))
     sw.add_argument("--resume", action="store_true",
@@ -123,6 +124,20 @@ def _parser() -> argparse.ArgumentParser:
     sc.add_argument("--passes", type=int, default=2,
                     help="runs per source: 1 (cold scene cache) or 2 (then warm)")
     sc.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    bs = bench_sub.add_parser("sweep", help="a sweep of K points x E episodes against one eval "
+                              "of K x E episodes, episodes per hour side by side")
+    bs.add_argument("spec", type=Path, nargs="?", default=REPO / "configs" / "sweeps" /
+                    "sigma_theta.yaml", metavar="SPEC.yaml",
+                    help="a grid or points SPEC (default: configs/sweeps/sigma_theta.yaml)")
+    bs.add_argument("--config", type=Path, default=None, help="base YAML config")
+    bs.add_argument("--episodes", type=int, default=16, help="episodes per point")
+    bs.add_argument("--batch-size", type=int, default=8)
+    bs.add_argument("--seed", type=int, default=0)
+    bs.add_argument("--repeats", type=int, default=1,
+                    help="runs of each, alternating which goes first; medians are reported")
+    bs.add_argument("--out", type=Path, default=Path("bench-results/sweep"))
+    bs.add_argument("overrides", nargs="*", metavar="key=value",
+                    help="config overrides for both runs, e.g. run.scenes=procedural:10")
     b = bench_sub.add_parser("eval", help="episodes per hour: the batched agent against the "
                              "sequential reference loop")
     _run_args(b)
@@ -262,6 +277,11 @@ def _run(args: argparse.Namespace) -> int:
 
         bench_scale.run(args.sources.split(","), args.episodes, args.batch_size, args.seed,
                         args.out, args.procthor, list(args.overrides), args.passes)
+    elif args.command == "bench" and args.target == "sweep":
+        from eval.bench import sweep as bench_sweep
+
+        bench_sweep.run(args.spec, args.episodes, args.batch_size, args.seed, args.out,
+                        list(args.overrides), args.repeats, args.config)
     elif args.command == "bench" and args.target == "kernels":
         from mvpnav_jax import configure_host_devices
 

@@ -40,10 +40,11 @@ from eval.run.progress import Progress
 from eval.run.report import METRICS, _figure, _md_table, _save, summarize, write_summary
 from eval.run.scheduler import ResumeError, RunFiles, Scheduler, _scene_key, record_key
 from eval.run.stats import RESAMPLES, compare_runs
-from eval.run.sweep_spec import SHARED_EXCEPT, SweepGroup, SweepSpec, group_points, load_spec
+from eval.run.sweep_spec import (SHARED_EXCEPT, SweepGroup, SweepPoint, SweepSpec, agent_key,
+                                 group_points, load_spec)
 
-__all__ = ["SweepJob", "PointFeed", "run_sweep", "write_outputs", "sweep_table", "print_sweep",
-           "RECORDS"]
+__all__ = ["SweepJob", "PointFeed", "GroupRunner", "open_sweep", "run_sweep", "write_outputs",
+           "sweep_table", "print_sweep", "RECORDS"]
 
 RECORDS = "sweep_episodes.jsonl"
 FINGERPRINT = "sweep_fingerprint"
@@ -137,9 +138,11 @@ def _fingerprint(cfg: EvalConfig, spec: SweepSpec, keys: Sequence[str]) -> str:
     d = config_to_dict(cfg)
     for key in ("out", "batch_size", "checkpoint_every", "prefetch"):
         d["run"].pop(key, None)
-    return json.dumps({"sweep": True, "config": d,
-                       "points": [[p.name, list(p.overrides)] for p in spec.points],
-                       "jobs": list(keys)}, sort_keys=True)
+    what = {"sweep": True, "config": d,
+            "points": [[p.name, list(p.overrides)] for p in spec.points], "jobs": list(keys)}
+    if spec.kind == "search":  # its points are asked as it goes: the search fixes them
+        what["search"] = spec.raw["search"]
+    return json.dumps(what, sort_keys=True)
 
 
 def _describe_group(group: SweepGroup) -> str:
@@ -157,6 +160,160 @@ def _took(seconds: float) -> str:
     return f"{minutes} min {seconds} s" if minutes else f"{seconds} s"
 
 
+class GroupRunner:
+    """Runs groups of points into one sweep folder, keeping what the folder has finished.
+
+    Args:
+      cfg: the base config; ``catalog``, ``plans``, ``errors``: its run (``plan_run``'s).
+      files: the folder (records ``RECORDS``); ``keys``: every job key the sweep can run.
+      on_disk: the records on disk when the sweep started (empty for a fresh sweep).
+
+    The agent is kept from one group to the next while they can share it (``agent_key``: a
+    search's rounds) and built again for a group that cannot, one agent alive at a time;
+    ``notes`` (the backends, by group index) and ``runs`` (wall time and episodes run, by group
+    index) fill as groups run.
+    """
+
+    def __init__(self, cfg: EvalConfig, catalog, plans, errors, files: RunFiles,
+                 keys: Sequence[str], on_disk: Sequence[dict], *, progress: bool = True,
+                 stream=sys.stderr, log=sys.stdout):
+        self.cfg, self.catalog, self.plans, self.errors = cfg, catalog, plans, errors
+        self.files, self.keys = files, list(keys)
+        self.error_keys = [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
+        self.episodes = ordered_keys(plans) + self.error_keys
+        self.before = {record_key(r) for r in on_disk}
+        self.finished = set(self.before)
+        self.recorded = {_scene_key(r) for r in on_disk if r["episode_id"] == "-"}
+        self.progress, self.stream, self.log = progress, stream, log
+        self.notes: dict[int, dict] = {}
+        self.runs: dict[int, dict] = {}
+        self._setups: dict[str, dict] = {}
+        self._agent_of: tuple[str, BatchAgent] | None = None
+
+    def _setup(self, cfg: EvalConfig) -> dict:
+        """The backends and reasoner of ``cfg``'s agent (built once per ``agent_key``):
+        ``{"backends": (geometry, segmentation, reasoner), "notes": {...}}``."""
+        from perception.backends import make_backends
+
+        from eval.run.config import backend_specs
+        from eval.run.evaluate import make_reasoner_from_config
+
+        key = agent_key(cfg)
+        if key not in self._setups:
+            geometry, segmentation = make_backends(backend_specs(cfg))
+            reasoner = make_reasoner_from_config(cfg)
+            notes = {"geometry": geometry.description, "segmentation": segmentation.description,
+                     "reasoning": getattr(reasoner, "description", reasoner.name),
+                     "map": "each episode's map spans its scene's raster grid (the house's "
+                            "bounding box, not its contents)"}
+            self._setups[key] = {"backends": (geometry, segmentation, reasoner), "notes": notes}
+        return self._setups[key]
+
+    def _agent(self, cfg: EvalConfig) -> BatchAgent:
+        from eval.run.evaluate import settings_from_config
+
+        key = agent_key(cfg)
+        if self._agent_of is None or self._agent_of[0] != key:
+            self._agent_of = None  # the last group's agent goes before the next is built
+            self._agent_of = (key, BatchAgent(settings_from_config(cfg),
+                                              *self._setup(cfg)["backends"],
+                                              self.cfg.run.batch_size))
+        return self._agent_of[1]
+
+    def done(self, group: SweepGroup) -> bool:
+        """Whether every (point, episode) of ``group`` is on disk (an episode of a house whose
+        scene-level error is recorded for the point counts as done)."""
+        for p in group.points:
+            for plan in self.plans:
+                if f"{p.name}/{plan.name}" in self.recorded:
+                    continue
+                if any(f"{p.name}/{plan.name}/{e}" not in self.finished
+                       for e in plan.episode_ids):
+                    return False
+            if any(f"{p.name}/{k}" not in self.finished for k in self.error_keys):
+                return False
+        return True
+
+    def run(self, group: SweepGroup, label: str | None = None) -> None:
+        """Run ``group``'s unfinished jobs (``label``, when given, heads a line in the log)."""
+        run = self.cfg.run
+        self.notes[group.index] = self._setup(group.config)["notes"]
+        if self.done(group):
+            self.runs[group.index] = {"wall_s": 0.0, "episodes_run": 0}
+            return
+        started = time.perf_counter()
+        agent = self._agent(group.config)
+        names = {p.name for p in group.points}
+        inner = EpisodeFeed(self.catalog, self.plans, agent.pool, run.seed, protocol_of(self.cfg),
+                            prefetch=run.prefetch)
+        feed = PointFeed(inner, [(p.name, planner_params(p.config)) for p in group.points],
+                         self.errors)
+        scheduler = Scheduler(agent, feed, self.files, checkpoint_every=run.checkpoint_every,
+                              keys=self.keys)
+        scheduler.restore()  # what a resumed folder, or an earlier group, has finished
+        if label:
+            print(f"{label}: {len(group.points)} point(s) x {len(self.episodes)} episodes",
+                  file=self.log)
+        self.log.flush()
+        bar = Progress(len(feed.keys), stream=self.stream,
+                       already_done=len(set(feed.keys) & feed.done), disable=not self.progress)
+        scheduler.on_record = bar.add
+        try:
+            scheduler.run()
+        finally:
+            bar.close()
+        now = self.files.read_records()
+        ran = sum(1 for r in now if r.get("point") in names and r["episode_id"] != "-"
+                  and record_key(r) not in self.finished)
+        self.runs[group.index] = {"wall_s": time.perf_counter() - started, "episodes_run": ran}
+        self.finished |= {record_key(r) for r in now}
+        self.recorded |= {_scene_key(r) for r in now if r["episode_id"] == "-"}
+
+    def summary(self, points: Sequence[SweepPoint], groups: Sequence[SweepGroup], wall: float,
+                records: Sequence[dict]) -> dict:
+        """The sweep's run figures (``write_outputs``' ``sweep_run``) from its records."""
+        ran = sum(self.runs[g.index]["episodes_run"] for g in groups)
+        episode = [r for r in records if r["episode_id"] != "-"]
+        kept = sum(1 for r in episode if record_key(r) in self.before)
+        sweep_run = {"wall_s": wall, "episodes_run": ran, "episodes_kept": kept,
+                     "episodes_per_hour": 3600.0 * ran / wall if wall > 0 and ran else None,
+                     "houses": len(self.catalog), "groups": [self.runs[g.index] for g in groups]}
+        sweep_run["points"] = {p.name: {
+            "episodes_run": sum(1 for r in episode if r.get("point") == p.name
+                                and record_key(r) not in self.before),
+            "episodes_kept": sum(1 for r in episode if r.get("point") == p.name
+                                 and record_key(r) in self.before)}
+            for p in points}
+        return sweep_run
+
+
+def open_sweep(cfg: EvalConfig, spec: SweepSpec, keys_of, resume: bool, *, progress=True,
+               stream=sys.stderr, log=sys.stdout) -> GroupRunner:
+    """Plan the base config's run, check and open the folder ``cfg.run.out`` for the sweep
+    ``spec`` (``keys_of(episodes)``: every job key it can run) and return its ``GroupRunner``.
+
+    Raises:
+      FileExistsError: the folder holds a sweep and ``resume`` is off, or an eval run.
+      eval.run.scheduler.ResumeError: ``resume`` on a folder of another run.
+    """
+    from eval.run.evaluate import plan_run
+
+    out = Path(cfg.run.out)
+    if not resume and ((out / RECORDS).exists() or (out / FINGERPRINT).exists()):
+        raise FileExistsError(f"{out} already holds a sweep ({RECORDS}); pass --resume to "
+                              "continue it or choose another --out")
+    if (out / "episodes.jsonl").exists():
+        raise FileExistsError(f"{out} holds an eval run (episodes.jsonl); choose another --out")
+    catalog, plans, errors = plan_run(cfg)
+    episodes = ordered_keys(plans) + [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
+    keys = keys_of(episodes)
+    files = RunFiles(out, _fingerprint(cfg, spec, keys), records=RECORDS)
+    _check_fingerprint(files, resume)
+    on_disk = files.read_records() if resume else []
+    return GroupRunner(cfg, catalog, plans, errors, files, keys, on_disk, progress=progress,
+                       stream=stream, log=log)
+
+
 def run_sweep(cfg: EvalConfig, spec: SweepSpec | str | Path, *, resume: bool = False,
               base_overrides: Sequence[str] = (), config_file: str | Path | None = None,
               progress: bool = True, stream=sys.stderr, log=sys.stdout) -> dict:
@@ -165,7 +322,8 @@ def run_sweep(cfg: EvalConfig, spec: SweepSpec | str | Path, *, resume: bool = F
 
     Args:
       cfg: the base config (its run section says which episodes, seeds and folder).
-      spec: a read SPEC, or its file (read and validated against ``cfg`` first).
+      spec: a read SPEC, or its file (read and validated against ``cfg`` first); a ``search``
+        runs as ``eval.run.sweep_search.run_search``.
       base_overrides, config_file: the ``key=value`` overrides and the config file (None: the
         defaults) that made ``cfg``, recorded in sweep.json.
       progress: a progress bar per group on ``stream``; ``log`` gets the groups and the rate.
@@ -175,97 +333,34 @@ def run_sweep(cfg: EvalConfig, spec: SweepSpec | str | Path, *, resume: bool = F
       eval.run.scheduler.ResumeError: ``resume`` on a folder of another run.
       FileExistsError: the folder holds a sweep and ``resume`` is off.
     """
-    from perception.backends import make_backends
-
-    from eval.run.config import backend_specs
-    from eval.run.evaluate import make_reasoner_from_config, plan_run, settings_from_config
-
     if not isinstance(spec, SweepSpec):
         spec = load_spec(spec, cfg)
-    out = Path(cfg.run.out)
-    if not resume and (out / RECORDS).exists():
-        raise FileExistsError(f"{out} already holds a sweep ({RECORDS}); pass --resume to "
-                              "continue it or choose another --out")
-    if (out / "episodes.jsonl").exists():
-        raise FileExistsError(f"{out} holds an eval run (episodes.jsonl); choose another --out")
-    run = cfg.run
+    if spec.kind == "search":
+        from eval.run.sweep_search import run_search
+
+        return run_search(cfg, spec, resume=resume, base_overrides=base_overrides,
+                          config_file=config_file, progress=progress, stream=stream, log=log)
     started = time.perf_counter()
-    groups = group_points(spec, cfg)
+    groups = group_points(spec.points, cfg)
     print(f"sweep {spec.path}: {len(spec.points)} points in {len(groups)} group(s); points that "
           f"differ only in planner values other than {', '.join(SHARED_EXCEPT)} share an agent "
           "and a batch, the others run one group after another", file=log)
     for group in groups:
         print("  " + _describe_group(group), file=log)
     log.flush()
-    catalog, plans, errors = plan_run(cfg)
-    error_keys = [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
-    episodes = ordered_keys(plans) + error_keys
-    keys = [f"{p.name}/{key}" for g in groups for key in episodes for p in g.points]
-    files = RunFiles(out, _fingerprint(cfg, spec, keys), records=RECORDS)
-    _check_fingerprint(files, resume)
-    on_disk = files.read_records() if resume else []
-    before = {record_key(r) for r in on_disk}
-    finished = set(before)
-    recorded = {_scene_key(r) for r in on_disk if r["episode_id"] == "-"}
-    notes, group_runs = {}, {}
+    runner = open_sweep(cfg, spec, lambda episodes: [f"{p.name}/{key}" for g in groups
+                                                     for key in episodes for p in g.points],
+                        resume, progress=progress, stream=stream, log=log)
     try:
         for group in groups:
-            geometry, segmentation = make_backends(backend_specs(group.config))
-            reasoner = make_reasoner_from_config(group.config)
-            notes[group.index] = {
-                "geometry": geometry.description, "segmentation": segmentation.description,
-                "reasoning": getattr(reasoner, "description", reasoner.name),
-                "map": "each episode's map spans its scene's raster grid (the house's bounding "
-                       "box, not its contents)"}
-            if _group_done(group, plans, error_keys, finished, recorded):
-                group_runs[group.index] = {"wall_s": 0.0, "episodes_run": 0}
-                continue
-            group_started = time.perf_counter()
-            names = {p.name for p in group.points}
-            agent = BatchAgent(settings_from_config(group.config), geometry, segmentation,
-                               reasoner, run.batch_size)
-            inner = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg),
-                                prefetch=run.prefetch)
-            feed = PointFeed(inner, [(p.name, planner_params(p.config)) for p in group.points],
-                             errors)
-            scheduler = Scheduler(agent, feed, files, checkpoint_every=run.checkpoint_every,
-                                  keys=keys)
-            if resume or group.index > 0:
-                scheduler.restore()
-            print(f"group {group.index + 1}/{len(groups)}: {len(group.points)} point(s) x "
-                  f"{len(episodes)} episodes", file=log)
-            log.flush()
-            bar = Progress(len(feed.keys), stream=stream,
-                           already_done=len(set(feed.keys) & feed.done), disable=not progress)
-            scheduler.on_record = bar.add
-            try:
-                scheduler.run()
-            finally:
-                bar.close()
-            now = files.read_records()
-            ran = sum(1 for r in now if r.get("point") in names and r["episode_id"] != "-"
-                      and record_key(r) not in finished)
-            group_runs[group.index] = {"wall_s": time.perf_counter() - group_started,
-                                       "episodes_run": ran}
-            finished |= {record_key(r) for r in now}
+            runner.run(group, f"group {group.index + 1}/{len(groups)}")
     finally:
-        files.close()
-    wall = time.perf_counter() - started
-    records = files.read_records()
-    ran = sum(g["episodes_run"] for g in group_runs.values())
-    kept = sum(1 for r in records if record_key(r) in before and r["episode_id"] != "-")
-    sweep_run = {"wall_s": wall, "episodes_run": ran, "episodes_kept": kept,
-                 "episodes_per_hour": 3600.0 * ran / wall if wall > 0 and ran else None,
-                 "houses": len(catalog), "groups": [group_runs[g.index] for g in groups]}
-    sweep_run["points"] = {p.name: {
-        "episodes_run": sum(1 for r in records if r.get("point") == p.name
-                            and r["episode_id"] != "-" and record_key(r) not in before),
-        "episodes_kept": sum(1 for r in records if r.get("point") == p.name
-                             and r["episode_id"] != "-" and record_key(r) in before)}
-        for p in spec.points}
-    result = write_outputs(out, spec, groups, records, notes, sweep_run, base_overrides,
-                           config_file)
-    print_sweep(result, out, file=log)
+        runner.files.close()
+    records = runner.files.read_records()
+    sweep_run = runner.summary(spec.points, groups, time.perf_counter() - started, records)
+    result = write_outputs(cfg.run.out, spec, groups, records, runner.notes, sweep_run,
+                           base_overrides, config_file)
+    print_sweep(result, cfg.run.out, file=log)
     return result
 
 
@@ -282,20 +377,6 @@ def _check_fingerprint(files: RunFiles, resume: bool) -> None:
                           "different SPEC, config or episode list")
     if resume:
         files.load_state()  # a foreign checkpoint raises
-
-
-def _group_done(group: SweepGroup, plans, error_keys, finished: set, recorded: set) -> bool:
-    """Whether every (point, episode) of ``group`` is on disk (an episode of a house whose
-    scene-level error is recorded for the point counts as done)."""
-    for p in group.points:
-        for plan in plans:
-            if f"{p.name}/{plan.name}" in recorded:
-                continue
-            if any(f"{p.name}/{plan.name}/{e}" not in finished for e in plan.episode_ids):
-                return False
-        if any(f"{p.name}/{k}" not in finished for k in error_keys):
-            return False
-    return True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,9 +398,14 @@ def _get(cfg, key: str):
 
 def write_outputs(out: str | Path, spec: SweepSpec, groups: Sequence[SweepGroup],
                   records: Sequence[dict], notes: dict, sweep_run: dict,
-                  base_overrides: Sequence[str] = (), config_file=None) -> dict:
+                  base_overrides: Sequence[str] = (), config_file=None,
+                  extra: dict | None = None, plotter=None) -> dict:
     """Write every point's folder, ``sweep.json``, ``sweep.md``, ``plots/`` and ``best.yaml``
-    from the sweep's records; returns the content of ``sweep.json``."""
+    from the sweep's records; returns the content of ``sweep.json``.
+
+    The best point is the one with the highest SPL, or for a search its objective's best (the
+    first of a tie); ``extra`` joins sweep.json (a search's study), ``plotter(folder, spec,
+    rows)`` draws the plots (default ``write_plots``)."""
     out = Path(out)
     group_of = {p.name: g for g in groups for p in g.points}
     by_point: dict[str, list[dict]] = {p.name: [] for p in spec.points}
@@ -358,8 +444,10 @@ def write_outputs(out: str | Path, spec: SweepSpec, groups: Sequence[SweepGroup]
                      "vs_first": {m: {"diff": d["diff"], "ci95": d["ci95"], "episodes": d["n"],
                                       "left_out": d["left_out"]}
                                   for m, d in s["vs_first"].items()}})
-    scored = [r for r in rows if r["spl"] is not None]
-    best = max(scored, key=lambda r: r["spl"]) if scored else None  # max: the first of a tie
+    metric = spec.search.objective if spec.search else "spl"
+    sign = -1.0 if spec.search and spec.search.direction == "minimize" else 1.0
+    scored = [r for r in rows if r[metric] is not None]
+    best = max(scored, key=lambda r: sign * r[metric]) if scored else None  # max: first of a tie
     result = {
         "spec": {"path": spec.path, "kind": spec.kind, "keys": list(spec.keys), **spec.raw},
         "config_file": None if config_file is None else str(config_file),
@@ -369,14 +457,16 @@ def write_outputs(out: str | Path, spec: SweepSpec, groups: Sequence[SweepGroup]
         "points": rows,
         "first": first,
         "best": best["name"] if best else None,
+        "best_by": metric,
         "intervals": {"level": 0.95, "method": "percentile bootstrap over episodes, paired by "
                       "episode key", "resamples": RESAMPLES},
         "run": {k: v for k, v in sweep_run.items() if k not in ("groups", "points")},
+        **(extra or {}),
     }
-    plots = write_plots(out / "plots", spec, rows)
+    plots = (plotter or write_plots)(out / "plots", spec, rows)
     if best is not None:
         point = next(p for p in spec.points if p.name == best["name"])
-        write_best(out / "best.yaml", point, out / "best")
+        write_best(out / "best.yaml", point, out / "best", _LABEL[metric].split(" (")[0])
     _write_text(out / "sweep.json", json.dumps(result, indent=2, allow_nan=False) + "\n")
     _write_text(out / "sweep.md", sweep_table(result, {k: str(Path(v).relative_to(out))
                                                        for k, v in plots.items()}) + "\n")
@@ -387,10 +477,11 @@ def _point_config(cfg: EvalConfig, folder: Path) -> EvalConfig:
     return dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, out=str(folder)))
 
 
-def write_best(path: Path, point, out: Path) -> Path:
-    """``point``'s whole config as a YAML file ``load_config`` reads (its ``run.out``: ``out``)."""
+def write_best(path: Path, point, out: Path, by: str = "SPL") -> Path:
+    """``point``'s whole config as a YAML file ``load_config`` reads (its ``run.out``: ``out``);
+    ``by`` names the metric it was best by."""
     cfg = _point_config(point.config, out)
-    header = (f"# The best point of a sweep by SPL: {point.name}\n"
+    header = (f"# The best point of a sweep by {by}: {point.name}\n"
               f"# overrides of the base config: {' '.join(point.overrides) or '(none)'}\n"
               f"# run it: mvpnav eval --config {path}\n")
     _write_text(path, header + yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
@@ -433,6 +524,16 @@ def sweep_table(result: dict, plots: dict | None = None) -> str:
              "over the episodes both ran without error."]
     if result["base_overrides"]:
         parts.append("Base config overrides: `" + " ".join(result["base_overrides"]) + "`")
+    search = result.get("search")
+    if search:
+        told = sum(1 for t in search["history"] if t["state"] == "COMPLETE")
+        parts.append(f"An optuna study ({search['sampler']}) of {len(search['history'])} of "
+                     f"{search['trials']} trials, {search['batch']} asked at a time, "
+                     f"{search['direction']} {_LABEL[search['objective']].split(' (')[0]} "
+                     f"({told} told, {len(search['history']) - told} failed); the study is "
+                     f"`{search['study']}`"
+                     + (f"; {search['base_config_trial']} is the base config's values."
+                        if search["base_config_trial"] else "."))
     parts.append("## Groups")
     lines = []
     for g in result["groups"]:
@@ -454,7 +555,8 @@ def sweep_table(result: dict, plots: dict | None = None) -> str:
         table.append(cells)
     parts += ["## Results", _md_table(header, table)]
     if result["best"]:
-        parts.append(f"Best by SPL: **{result['best']}**, written as `best.yaml` "
+        by = _LABEL[result.get("best_by", "spl")].split(" (")[0]
+        parts.append(f"Best by {by}: **{result['best']}**, written as `best.yaml` "
                      "(`mvpnav eval --config best.yaml` runs it).")
     if plots:
         parts.append("## Plots")
@@ -482,6 +584,10 @@ def print_sweep(result: dict, out: str | Path, file=sys.stdout) -> None:
             f"  ΔSPL {100 * d['diff']:+.1f} [{100 * d['ci95'][0]:.1f}, {100 * d['ci95'][1]:.1f}]")
         print(f"  {r['name']}: SR {_pct(r['success'])}%  SPL {_pct(r['spl'])}%  "
               f"({r['episodes']} episodes){diff}", file=file)
+    if result.get("search") and result["best"]:
+        best = next(r for r in result["points"] if r["name"] == result["best"])
+        print(f"  best by {result['best_by']}: {best['name']} ({' '.join(best['overrides'])})",
+              file=file)
     print(f"{_rate_line(result)}; table: {Path(out) / 'sweep.md'}", file=file)
 
 
