@@ -99,15 +99,20 @@ SWEEP = {"stamp": STAMP, "spec": "configs/sweeps/sigma_theta.yaml", "points": 3,
                   {"run": "sweep", "episodes": 24, "wall_s": 150.0, "walls_s": [152.0, 148.0],
                    "episodes_per_hour": 576.0}],
          "ratio": 1.2}
+# a long run: 2,000 episodes; the resident set climbs by 100 MB over the first 500 episodes, then
+# by 2 MB per 100 episodes, sampled every 50 episodes
+LONG_CURVE = [[5.0 * n, n, 1000.0 + (n / 5 if n <= 500 else 100 + (n - 500) / 50)]
+              for n in range(0, 2001, 50)]
+LONG = {"stamp": STAMP, "rows": [{**_scale_row("procedural:1000", "cold", 1200.0),
+                                  "episodes": 2000, "rss_curve": LONG_CURVE}]}
 RESULTS = {"kernels": KERNELS, "sim": SIM, "perception": PERCEPTION, "eval": EVAL,
-           "scale": SCALE, "sweep": SWEEP}
+           "scale": SCALE, "scale-long": LONG, "sweep": SWEEP}
 
 
 def _write_results(folder: Path, names=report.BENCHMARKS) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     for name in names:
-        path = (folder / name / f"{name}.json" if name in ("scale", "sweep")
-                else folder / f"{name}.json")
+        path = folder / report.RESULT_FILES.get(name, (f"{name}.json",))[0]
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(RESULTS[name], indent=2))
     return folder
@@ -142,6 +147,13 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
            "1314 / 1326 / 1338 / 1355 | 40 / 80 / 120 / 151 | 3 |" in sc
     assert "| procedural:100 | 100 (10) | warm | 10.0 | 39.5 | 990 | 0.90x |" in sc
     assert "| procedural:10 | 10 (10) | warm | 10.0 | 39.5 | 1100 | 1.00x |" in sc
+    assert "memory (MB) at each tenth" not in sc  # curves of one sample reach no tenth
+    long = rendered["scale-long"]
+    assert "| procedural:1000 | 1000 (10) | cold |" in long
+    # at 200, 400, ..., 2000 episodes; from 500 on: 1100 to 1130, 2 MB per 100 episodes
+    assert ("- procedural:1000 (cold caches), 2000 episodes: 1040 / 1080 / 1102 / 1106 / 1110 / "
+            "1114 / 1118 / 1122 / 1126 / 1130; after warm-up 1100 to 1130, +20 per 1,000 "
+            "episodes") in long
     sw = rendered["sweep"]
     assert "| `mvpnav eval`, 24 episodes | 24 | 180 | 480 |" in sw
     assert "| `mvpnav sweep`, 3 points x 8 episodes (1 group) | 24 | 150 | 576 |" in sw

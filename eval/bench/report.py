@@ -21,11 +21,16 @@ from pathlib import Path
 
 from eval.bench.stamp import describe
 
-__all__ = ["BENCHMARKS", "TABLES", "ReportError", "kernels_table", "sim_table",
-           "perception_table", "eval_table", "scale_table", "sweep_table", "result_path", "load", "render",
-           "splice", "main"]
+__all__ = ["BENCHMARKS", "RESULT_FILES", "TABLES", "ReportError", "kernels_table", "sim_table",
+           "perception_table", "eval_table", "scale_table", "memory_curve", "sweep_table",
+           "result_path", "load", "render", "splice", "main"]
 
-BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "sweep")
+BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep")
+# where each one's JSON lies in the results folder (the first found); scale-long is a long
+# bench scale run (--out bench-results/scale-long), drawn as scale's table
+RESULT_FILES = {"scale": ("scale/scale.json", "scale.json"),
+                "scale-long": ("scale-long/scale.json",),
+                "sweep": ("sweep/sweep.json", "sweep.json")}
 
 
 class ReportError(ValueError):
@@ -136,7 +141,31 @@ def scale_table(result: dict | list) -> str:
                      f"{r['peak_rss_mb']:.0f} | "
                      f"{' / '.join(f'{m:.0f}' for m in r['rss_mb_at_quarters'])} | "
                      f"{reached} | {steps} |")
+    curves = [line for r in rows if (line := memory_curve(r))]
+    if curves:
+        lines += ["", "memory (MB) at each tenth of a run's episodes; after warm-up (the last "
+                      "three quarters of the episodes) its range and least-squares slope:", ""]
+        lines += curves
     return "\n".join(lines)
+
+
+def memory_curve(row: dict) -> str | None:
+    """One line: the resident set at each tenth of ``row``'s episodes (from its ``rss_curve`` of
+    (seconds, records, MB) samples) and, over the last three quarters, its range and its slope in
+    MB per 1,000 episodes; None for a curve that does not reach every tenth."""
+    curve, done = row.get("rss_curve") or [], row["episodes"]
+    tenths = [next((m for _, n, m in curve if n >= q * done / 10), None) for q in range(1, 11)]
+    after = [(n, m) for _, n, m in curve if n >= done / 4]
+    if None in tenths or len(after) < 2:
+        return None
+    mean_n = sum(n for n, _ in after) / len(after)
+    mean_m = sum(m for _, m in after) / len(after)
+    spread = sum((n - mean_n) ** 2 for n, _ in after)
+    slope = sum((n - mean_n) * (m - mean_m) for n, m in after) / spread if spread else 0.0
+    low, high = min(m for _, m in after), max(m for _, m in after)
+    return (f"- {row['source']} ({row['scene_cache_state']} caches), {done} episodes: "
+            f"{' / '.join(f'{m:.0f}' for m in tenths)}; after warm-up {low:.0f} to {high:.0f}, "
+            f"{1000 * slope:+.0f} per 1,000 episodes")
 
 
 def sweep_table(result: dict) -> str:
@@ -155,17 +184,16 @@ def sweep_table(result: dict) -> str:
 
 
 TABLES = {"kernels": kernels_table, "sim": sim_table, "perception": perception_table,
-          "eval": eval_table, "scale": scale_table, "sweep": sweep_table}
+          "eval": eval_table, "scale": scale_table, "scale-long": scale_table,
+          "sweep": sweep_table}
 
 
 # --- results ----------------------------------------------------------------------------------
 
 def result_path(results: Path, name: str) -> Path | None:
-    """Where ``name``'s JSON lies in ``results`` (scale and sweep: NAME/NAME.json, else
-    NAME.json); None when it is not there."""
-    results = Path(results)
-    candidates = ([results / name / f"{name}.json", results / f"{name}.json"]
-                  if name in ("scale", "sweep") else [results / f"{name}.json"])
+    """Where ``name``'s JSON lies in ``results`` (``RESULT_FILES``, else NAME.json); None when it
+    is not there."""
+    candidates = [Path(results) / f for f in RESULT_FILES.get(name, (f"{name}.json",))]
     return next((p for p in candidates if p.is_file()), None)
 
 
@@ -179,7 +207,7 @@ def load(path: Path, name: str) -> dict:
                           f"{err.colno})") from None
     except UnicodeDecodeError as err:
         raise ReportError(f"{path}: not valid JSON: {err}") from None
-    if name == "scale" and isinstance(result, list):
+    if name in ("scale", "scale-long") and isinstance(result, list):
         result = {"rows": result}
     if not isinstance(result, dict):
         raise ReportError(f"{path}: a bench {name} result is a JSON object, this file holds a "

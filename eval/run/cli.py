@@ -149,7 +149,8 @@ def _parser() -> argparse.ArgumentParser:
                                "results, printed or written between a file's bench markers")
     rep.add_argument("--results", type=Path, default=Path("bench-results"),
                      help="folder of the JSON results (default: %(default)s; scale from "
-                          "scale/scale.json or scale.json)")
+                          "scale/scale.json or scale.json, scale-long from "
+                          "scale-long/scale.json)")
     written = rep.add_mutually_exclusive_group()
     written.add_argument("--write", type=Path, metavar="FILE",
                          help="replace what lies between <!-- bench:NAME --> and "
