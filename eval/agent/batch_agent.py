@@ -59,6 +59,7 @@ from perception.stage import StageBuffer
 from .mapping import approach_point, entity_view, frontier_sectors, target_gap, wrap
 from .planning import CROP_STEP, Planner, disc_window
 from .recorded_stage import stage_arrays
+from .records import ActionLog, episode_record
 from .settings import AgentSettings
 
 __all__ = ["EpisodeJob", "EpisodeOutcome", "BatchAgent", "SCAN", "NAVIGATE", "JUDGE", "RECOVER"]
@@ -126,6 +127,7 @@ class _Slot:
     rng: np.random.Generator | None = None
     snapshot: dict | None = None
     want_snapshot: bool = False
+    log: ActionLog | None = None
 
 
 class BatchAgent:
@@ -279,7 +281,8 @@ class BatchAgent:
             raise
         s = _Slot(job=job, house=house, scene=scene, main=spec.main, sub=spec.sub,
                   todo=self.settings.turns_per_scan, rng=np.random.default_rng(job.seed),
-                  want_snapshot=snapshot)
+                  want_snapshot=snapshot,
+                  log=ActionLog(tuple(map(float, ep.start_position)), float(ep.start_yaw)))
         s.positions.append(np.asarray(ep.start_position, np.float32))
         self.slots[slot] = s
         for row, value in zip(jax.tree_util.tree_leaves(self.params),
@@ -352,6 +355,9 @@ class BatchAgent:
                     actions[b] = self._action(b, s, local[b], plan_action[b] if plan else STOP)
                 except Exception as error:  # noqa: BLE001
                     self._failed.append(self._fail(b, "action", error))
+        for b, s in enumerate(self.slots):
+            if s is not None:
+                s.log.actions.append(int(actions[b]))
         sim, obs = self._advance(self.pool.arrays, self.sim, actions)
         self.sim = jax.tree_util.tree_map(np.array, sim)
         self.obs = jax.tree_util.tree_map(np.array, obs)  # writable copies, for torch
@@ -586,6 +592,7 @@ class BatchAgent:
             s.goal_far = float(np.hypot(*(goals[k] - poses[k, :2]))) > float(
                 self.params.replan_radius[b])
             s.needs_stage, s.stage_steps = False, 0
+            s.log.stage_starts.append(len(s.log.actions))
             if not has_goal[k]:  # nothing to go to: wander, then look again
                 s.phase, s.todo = RECOVER, cfg.recovery_steps
                 s.recovery_turn = TURN_LEFT if s.rng.random() < 0.5 else TURN_RIGHT
@@ -785,17 +792,15 @@ class BatchAgent:
         raised = traceback.extract_tb(error.__traceback__)
         at = f" ({Path(raised[-1].filename).name}:{raised[-1].lineno})" if raised else ""
         ep = job.episode
-        so_far = lambda name: None if b is None else getattr(self.sim, name)[b].item()  # noqa: E731
-        return {
-            "episode_id": ep.episode_id, "scene_id": ep.scene_id,
-            "object_category": ep.object_category, "success": None, "spl": None,
-            "soft_spl": None, "distance_to_goal": None, "num_steps": so_far("num_steps"),
-            "path_length": so_far("path_length"), "geodesic_distance": ep.geodesic_distance,
-            "collisions": so_far("collisions"), "stop_reason": "error",
-            "stages": s.stage if s else 0, "judge_attempts": s.judge_attempts if s else 0,
-            "error": f"{where}: {type(error).__name__}: {error}{at}",
-            "fallbacks": s.fallbacks if s else [],
-        }
+        so_far = {} if b is None else {name: getattr(self.sim, name)[b].item()
+                                       for name in ("num_steps", "path_length", "collisions")}
+        log = (s.log.fields(self.sim.position[b], self.sim.yaw[b])
+               if s is not None and b is not None else None)
+        return episode_record(
+            ep.episode_id, ep.scene_id, ep.object_category, ep.geodesic_distance, **so_far,
+            error=f"{where}: {type(error).__name__}: {error}{at}", stages=s.stage if s else 0,
+            judge_attempts=s.judge_attempts if s else 0, fallbacks=s.fallbacks if s else (),
+            log=log)
 
     def _finish(self, b: int, s: _Slot) -> EpisodeOutcome:
         """The episode's record; the slot is freed."""
@@ -810,17 +815,12 @@ class BatchAgent:
         d = distance_to_goal_host(fields[key], sim.position, scene.grid)
         m = metrics_from_distance(np.float32(d), sim.called_stop, ep.geodesic_distance,
                                   sim.path_length, proto.success_distance)
-        record = {
-            "episode_id": ep.episode_id, "scene_id": ep.scene_id,
-            "object_category": ep.object_category,
-            "success": float(m.success), "spl": float(m.spl), "soft_spl": float(m.soft_spl),
-            "distance_to_goal": float(m.distance_to_goal), "num_steps": int(sim.num_steps),
-            "path_length": float(sim.path_length), "geodesic_distance": ep.geodesic_distance,
-            "collisions": int(sim.collisions),
-            "stop_reason": "stop" if bool(sim.called_stop) else "max_steps",
-            "stages": s.stage, "judge_attempts": s.judge_attempts, "error": None,
-            "fallbacks": s.fallbacks,
-        }
+        record = episode_record(
+            ep.episode_id, ep.scene_id, ep.object_category, ep.geodesic_distance, metrics=m,
+            stop_reason="stop" if bool(sim.called_stop) else "max_steps",
+            num_steps=sim.num_steps, path_length=sim.path_length, collisions=sim.collisions,
+            stages=s.stage, judge_attempts=s.judge_attempts, fallbacks=s.fallbacks,
+            log=s.log.fields(sim.position, sim.yaw))
         self.slots[b] = None
         self.pool.release(s.house)
         return EpisodeOutcome(s.job, record, np.stack(s.positions), s.snapshot)

@@ -24,6 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from eval.agent import EpisodeJob
+from eval.agent.records import episode_record
 from eval.world.episodes import Episode, EpisodeSamplingError, sample_episodes
 from eval.run.scheduler import episode_seed
 from eval.world.sim import ScenePool
@@ -42,10 +43,7 @@ def error_record(scene_id: str, error: str) -> dict:
 def episode_error_record(episode_id: str, scene_id: str, category: str | None, error: str,
                          geodesic: float | None = None) -> dict:
     """The record of an episode that could not run at all."""
-    return {"episode_id": episode_id, "scene_id": scene_id, "object_category": category,
-            "success": None, "spl": None, "soft_spl": None, "distance_to_goal": None,
-            "num_steps": None, "path_length": None, "geodesic_distance": geodesic,
-            "collisions": None, "stop_reason": "error", "error": error, "fallbacks": []}
+    return episode_record(episode_id, scene_id, category, geodesic, error=error)
 
 
 @dataclasses.dataclass(frozen=True)
