@@ -108,3 +108,4 @@ run:
   out: runs/default
   checkpoint_every: 10       # finished episodes between checkpoints
   prefetch: true             # convert and sample the next house on a background thread
+  videos: 0                  # after the run, replay this many episodes (failures first) as videos

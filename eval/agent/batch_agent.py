@@ -128,6 +128,9 @@ class _Slot:
     snapshot: dict | None = None
     want_snapshot: bool = False
     log: ActionLog | None = None
+    direction: str = ""  # the latest explore direction
+    verdict: str = ""  # the judge's latest answer
+    value: np.ndarray | None = None  # the current stage's fused value map, when observed
 
 
 class BatchAgent:
@@ -182,6 +185,9 @@ class BatchAgent:
         self._blocked_plan = np.zeros(B, bool)  # this step's plan could not reach or saw no floor
         self._failed: list[EpisodeOutcome] = []  # episodes ended by an error, not yet returned
         self.traces: dict[str, int] = {}  # traces of the step per pool shape ("HxW")
+        # called after every step with (slot, step_view(...)) for each busy slot: a replay's
+        # video; None costs nothing
+        self.observer: Callable[[int, dict], None] | None = None
         cam, cfg = self.camera, self.sim_config
         mapped = resolve_strategy() != "vmap"
 
@@ -361,7 +367,39 @@ class BatchAgent:
         sim, obs = self._advance(self.pool.arrays, self.sim, actions)
         self.sim = jax.tree_util.tree_map(np.array, sim)
         self.obs = jax.tree_util.tree_map(np.array, obs)  # writable copies, for torch
+        if self.observer is not None:
+            for b, s in enumerate(self.slots):
+                if s is not None:
+                    self.observer(b, self._step_view(b, s, plan))
         return self._after_step(actions)
+
+    def _step_view(self, b: int, s: _Slot, plan) -> dict:
+        """What slot ``b`` held after its latest step, world frame (copies): the frame (``rgb``
+        u8[h, w, 3], ``K``, ``camera_pose``), ``pose`` (x, y, yaw), its own map's ``obstacle``
+        and ``unknown`` bool[h_m, w_m] with ``corner`` and ``cell``, ``goal`` (g_mid),
+        ``short_term_goal`` (None off NAVIGATE), the stage's fused ``value`` map (None before the
+        first), the GSSL's ``entities`` (center f32[n, 3], size f32[n, 3], yaw f32[n], label
+        i64[n], score f32[n]) and the caption's ``step``, ``action``, ``phase``, ``mode``,
+        ``direction``, ``stage``, ``verdict``, ``collided``, ``collisions``."""
+        corner = self.corner[b]
+        obstacle, unknown = (m.copy() for m in self._maps(b, "obstacle", "unknown"))
+        g = self.perception.gssl
+        valid = g.valid[b].numpy() & ~g.suppressed[b].numpy()
+        short = (np.asarray(plan.short_term_goal)[b] + corner
+                 if plan is not None and s.phase == NAVIGATE else None)
+        return {
+            "rgb": self.obs.rgb[b].copy(), "K": self.obs.K[b].copy(),
+            "camera_pose": self.obs.camera_pose[b].copy(),
+            "pose": self._world_poses()[b], "obstacle": obstacle, "unknown": unknown,
+            "corner": corner.copy(), "cell": self.cell, "goal": self.goal[b] + corner,
+            "short_term_goal": short, "value": s.value,
+            "entities": {"center": g.center[b][valid].numpy(), "size": g.size[b][valid].numpy(),
+                         "yaw": g.yaw[b][valid].numpy(), "label": g.label[b][valid].numpy(),
+                         "score": g.score[b][valid].numpy()},
+            "step": len(s.log.actions), "action": s.log.actions[-1], "phase": s.phase,
+            "mode": s.mode, "direction": s.direction, "stage": s.stage, "verdict": s.verdict,
+            "collided": bool(self.sim.collided[b]), "collisions": int(self.sim.collisions[b]),
+        }
 
     def _action(self, b: int, s: _Slot, pose: np.ndarray, planned: int) -> int:
         """The slot's action this step (phase logic)."""
@@ -409,6 +447,7 @@ class BatchAgent:
             label=int(self.perception.gssl.label[b, s.target]),
             evidence=self._evidence(s, category), images=rgb))
         s.judge_attempts += 1
+        s.verdict = "confirmed" if verdict.confirmed else "rejected"
         if verdict.fallback:
             s.fallbacks.append(verdict.fallback)
         if verdict.confirmed:
@@ -599,6 +638,9 @@ class BatchAgent:
             if s.want_snapshot and s.snapshot is None:
                 s.snapshot = self._snapshot(b, k, entities, poses[k], headings[k], explore[k],
                                             goal[k], use_goal[k])
+            if self.observer is not None:
+                s.value = self._value_map(b, k, entities, poses[k], headings[k], explore[k],
+                                          goal[k], use_goal[k])
 
     def _decide(self, rows: list[int], poses: np.ndarray) -> dict:
         """The reasoning backend's decisions for the slots ``rows`` (map-frame ``poses`` f32[E, 3]):
@@ -644,6 +686,7 @@ class BatchAgent:
         else:
             heading = pose[2] + DIRECTION_OFFSETS[DIRECTIONS.index(d.direction)]
             explore = 1.0
+            s.direction = d.direction
             if self._keeps_goal(b, s):
                 goal, use_goal = self.goal[b], True
         s.kept = s.kept + 1 if use_goal and s.mode == "explore" else 0
@@ -758,6 +801,15 @@ class BatchAgent:
 
     def _goal_spec(self, s: _Slot) -> GoalSpec:
         return GoalSpec(goal=s.job.episode.object_category, main=s.main, sub=s.sub)
+
+    def _value_map(self, b, k, entities, pose, heading, explore, goal, use_goal) -> np.ndarray:
+        """f32[h_m, w_m]: the fused value map of slot ``b``'s stage plan (``k``: its row in the
+        stage's ``entities``) on its own map."""
+        one = jax.tree_util.tree_map(lambda x: x[k], entities)
+        params = jax.tree_util.tree_map(lambda x: x[b], self.params)
+        plan = self.planner.layers(*self._maps(b, "obstacle", "unknown"), one, pose, heading,
+                                   explore, goal, use_goal, params)
+        return np.asarray(plan.layers.total)
 
     def _snapshot(self, b, k, entities, pose, heading, explore, goal, use_goal) -> dict:
         """The value layers of slot ``b``'s first decision, for the report's figure, and the

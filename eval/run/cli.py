@@ -158,6 +158,15 @@ def _parser() -> argparse.ArgumentParser:
     written.add_argument("--check", type=Path, metavar="FILE",
                          help="exit 1, with a diff, when FILE's tables differ from --write's")
 
+    rp = sub.add_parser("replay", help="one recorded episode of a run again, as a video: what "
+                        "the agent saw, its map, the stage's value map")
+    rp.add_argument("dir", type=Path, metavar="DIR", help="the run's folder (mvpnav eval --out)")
+    rp.add_argument("key", metavar="KEY", help="the episode, scene/episode (as report.md lists "
+                    "failures)")
+    rp.add_argument("--out", type=Path, default=None,
+                    help="the video (default: DIR/videos/KEY.mp4)")
+    rp.add_argument("--fps", type=float, default=10.0, help="frames per second (default 10)")
+
     episodes = sub.add_parser("episodes", help="fixed episode sets")
     episodes_sub = episodes.add_subparsers(dest="action", required=True)
     g = episodes_sub.add_parser("generate", help="sample a run's episodes into a Habitat "
@@ -233,16 +242,24 @@ def _enable_compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
+def _agent_process() -> None:
+    """A process that runs the agent: a CPU device per core, the compilation cache."""
+    from mvpnav_jax import configure_host_devices
+
+    try:  # the agent's per-episode kernels then use every core
+        configure_host_devices()
+    except RuntimeError:  # called in a process that already uses JAX: its devices stay
+        pass
+    _enable_compilation_cache()
+
+
 def _run(args: argparse.Namespace) -> int:
+    if args.command == "replay":
+        _agent_process()
+        return _replay(args)
     if args.command in ("eval", "ablate", "sweep") or (args.command == "bench"
                                                       and args.target == "eval"):
-        from mvpnav_jax import configure_host_devices
-
-        try:  # the agent's per-episode kernels then use every core
-            configure_host_devices()
-        except RuntimeError:  # called in a process that already uses JAX: its devices stay
-            pass
-        _enable_compilation_cache()
+        _agent_process()
         cfg = _load_run_config(args)
         if args.command == "sweep":
             from eval.run.sweep import run_sweep
@@ -313,6 +330,24 @@ def _run(args: argparse.Namespace) -> int:
             sc.generate(args.n, args.seed, args.out, args.glb)
         else:
             sc.convert(args.scenes, args.asset_db, args.out, args.glb)
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    """``mvpnav replay``: the video, and whether the replay took the recorded actions (1 when
+    it did not)."""
+    from eval.run.replay import replay_episode, video_path
+
+    out = args.out if args.out is not None else video_path(args.dir, args.key)
+    replay = replay_episode(args.dir, args.key, out, fps=args.fps)
+    r = replay.replayed
+    print(f"{args.key}: {r['num_steps']} steps, {r['stop_reason']}, success {r['success']:.0f}, "
+          f"SPL {r['spl']:.2f}; {replay.frames} frames in {replay.wall_s:.1f} s; video: "
+          f"{replay.video}")
+    if replay.diverged_at is not None:
+        print(f"mvpnav: warning: the replay left the recorded actions at step "
+              f"{replay.diverged_at} (a backend that is not deterministic?)", file=sys.stderr)
+        return 1
     return 0
 
 

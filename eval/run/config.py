@@ -51,6 +51,7 @@ __all__ = [
     "CONFIG_DIR", "REASONING_BACKENDS", "ConfigError", "EvalConfig", "ProtocolConfig",
     "PlannerConfig", "PerceptionConfig", "SimulatedConfig", "ReasoningConfig", "ChatConfig",
     "AgentConfig", "RunConfig", "load_config", "apply_overrides", "config_to_dict",
+    "config_from_dict", "RUN_KEYS_BESIDE_RESULTS",
     "protocol_of", "planner_params", "simulated_perception_config", "backend_specs",
     "load_ablations", "read_yaml",
 ]
@@ -216,6 +217,8 @@ class RunConfig:
       out: the output folder; checkpoint_every: finished episodes between checkpoints.
       prefetch: convert the next house and sample its episodes on a background thread while
         the current episodes run.
+      videos: after the run, replay this many episodes (failures first) as videos in
+        ``out/videos/``, linked from the report (``mvpnav replay``); 0: none.
     """
 
     scenes: str = "procedural"
@@ -228,6 +231,12 @@ class RunConfig:
     out: str = "runs/default"
     checkpoint_every: int = 10
     prefetch: bool = True
+    videos: int = 0
+
+
+# run keys that change how a run is carried out or where it is written, not its records
+# (left out of a run's fingerprint, so a resume may change them)
+RUN_KEYS_BESIDE_RESULTS = ("out", "batch_size", "checkpoint_every", "prefetch", "videos")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -368,6 +377,12 @@ def _build(cls, tree, prefix: str, source: str | None):
     return cls(**kwargs)
 
 
+def config_from_dict(tree: dict, source: str | None = None) -> EvalConfig:
+    """A config from ``config_to_dict``'s form (a run's ``summary.json`` keeps it), validated;
+    errors name ``source``."""
+    return _validate(_build(EvalConfig, tree, "", source))
+
+
 def config_to_dict(cfg) -> dict:
     """A config (or one section) as plain nested dicts of JSON types (tuples become lists).
 
@@ -400,6 +415,7 @@ _AT_LEAST_1 = ("run.num_scenes", "run.episodes", "run.batch_size", "run.checkpoi
 _AT_LEAST_0 = ("agent.scan_turns", "agent.min_stage_steps", "agent.recovery_steps",
                "agent.blocked_steps",
                "agent.value_map_snapshots", "agent.trajectory_samples", "reasoning.chat.retries",
+               "run.videos",
                "perception.min_baseline", "agent.collision_radius")
 _POSITIVE = ("agent.judge_radius", "agent.stuck_distance",
              "perception.map_range", "reasoning.chat.timeout")

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from eval.agent import AgentSettings, BatchAgent
-from eval.run.config import (EvalConfig, backend_specs, config_to_dict, planner_params, protocol_of)
+from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, backend_specs, config_to_dict,
+                             planner_params, protocol_of)
 from eval.run.episode_feed import EpisodeFeed, HousePlan, plan_from_file, plan_sampled
 from eval.world.episodes import goal_set
 from eval.world.habitat_io import read_episodes
@@ -84,7 +85,7 @@ def _fingerprint(cfg: EvalConfig, keys) -> str:
     """What fixes a run's results: the config less where it is written and its batch size (an
     episode's result does not depend on it), and the episode list."""
     d = config_to_dict(cfg)
-    for key in ("out", "batch_size", "checkpoint_every", "prefetch"):
+    for key in RUN_KEYS_BESIDE_RESULTS:
         d["run"].pop(key, None)
     return json.dumps({"config": d, "jobs": list(keys)}, sort_keys=True)
 
@@ -158,8 +159,23 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
                                                             for k in agent.planner._stages)},
     }
     write_summary(out, summary)
-    write_report(out, summary, _plots(files, summary, catalog, sample, cfg))
+    records = files.read_records()
+    write_report(out, summary, _plots(files, summary, catalog, sample, cfg),
+                 _videos(out, records, run.videos), records)
     return summary
+
+
+def _videos(out: Path, records: list[dict], k: int) -> dict[str, str]:
+    """Videos of ``k`` episodes (``eval.run.replay.select_videos``): {key: file relative to
+    ``out``}."""
+    from eval.run.replay import Replayer, select_videos, video_path  # it builds on this module
+
+    keys = select_videos(records, k)
+    if not keys:
+        return {}
+    replayer = Replayer(out)
+    return {key: str(replayer.replay(key, video_path(out, key)).video.relative_to(out))
+            for key in keys}
 
 
 def _plots(files: RunFiles, summary: dict, catalog, sample, cfg: EvalConfig) -> dict:

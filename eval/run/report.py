@@ -208,14 +208,19 @@ def write_summary(out_dir: str | Path, summary: dict) -> Path:
     return path
 
 
-def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | Path]) -> Path:
+def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | Path],
+                 videos: Mapping[str, str] | None = None, records: list[dict] | None = None
+                 ) -> Path:
     """Write ``report.md`` into ``out_dir``: protocol, results, per category, notes, errors and
-    fallbacks, the plots and the config.
+    fallbacks, the failed episodes, the plots, the videos and the config.
 
     Args:
       plots: caption -> image file, absolute or relative to ``out_dir`` (not to the working
         folder). Existing files are embedded as links relative to ``out_dir``; a missing one is
         listed as not written.
+      videos: episode key ("scene/episode") -> its video, relative to ``out_dir``.
+      records: the run's records: every failed episode (no success, no error) is listed with
+        its stop reason and the command that replays it.
 
     Returns:
       The report's path.
@@ -245,6 +250,8 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
                                [[k, str(v)] for k, v in summary["fallback_counts"].items()]))
     parts.append(_md_table(["stop reason", "count"],
                            [[k, str(v)] for k, v in summary["stop_reasons"].items()]))
+    if records:
+        parts += _failures(out_dir, records, videos or {})
     if plots:
         parts.append("## Plots")
         for caption, file in plots.items():
@@ -254,11 +261,31 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
                 parts.append(f"![{caption}]({rel})")
             else:
                 parts.append(f"_{caption}: not written ({file})_")
+    if videos:
+        parts += ["## Videos", "\n".join(f"- [{key}]({Path(file).as_posix()})"
+                                         for key, file in videos.items())]
     parts += ["## Config", "```yaml\n" + yaml.safe_dump(summary["config"], sort_keys=False)
               + "```"]
     path = out_dir / "report.md"
     path.write_text("\n\n".join(parts) + "\n")
     return path
+
+
+def _failures(out_dir: Path, records: list[dict], videos: Mapping[str, str]) -> list[str]:
+    """The report's table of failed episodes, in key order, with the command that replays each
+    (and its video when there is one)."""
+    failed = sorted((r for r in records if r.get("error") is None and not r.get("success")),
+                    key=lambda r: (str(r.get("point", "")), str(r["scene_id"]),
+                                   str(r["episode_id"])))
+    rows = []
+    for r in failed:
+        key = f"{r['scene_id']}/{r['episode_id']}"
+        video = f" ([video]({Path(videos[key]).as_posix()}))" if key in videos else ""
+        rows.append([key, str(r["object_category"]), str(r["stop_reason"]), str(r["num_steps"]),
+                     f"{r['distance_to_goal']:.2f}", f"`mvpnav replay {out_dir} {key}`{video}"])
+    return [f"## Failed episodes ({len(failed)})",
+            _md_table(["episode", "goal", "stop reason", "steps", "distance to goal (m)",
+                       "replay"], rows) if rows else "None."]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -136,7 +136,7 @@ def _fingerprint(cfg: EvalConfig, spec: SweepSpec, keys: Sequence[str]) -> str:
     """What fixes a sweep's results: the base config (less where it is written and its batch
     size), the points and the job list."""
     d = config_to_dict(cfg)
-    for key in ("out", "batch_size", "checkpoint_every", "prefetch"):
+    for key in RUN_KEYS_BESIDE_RESULTS:
         d["run"].pop(key, None)
     what = {"sweep": True, "config": d,
             "points": [[p.name, list(p.overrides)] for p in spec.points], "jobs": list(keys)}
