@@ -4,7 +4,8 @@ Each frame (``compose``) sets side by side, ``PANEL`` pixels high: the first-per
 with the GSSL's boxes (the agent's belief, not the scene's truth: yellow, the goal's categories
 red) and the short-term goal projected onto the floor; the agent's own map (unknown grey,
 obstacles black, seen free space white) with its path, pose and g_mid; the fused value map of
-the current stage with g_mid; and a caption line below. The frame where a new stage was planned
+the current stage (the square root of its share of the maximum) with g_mid; and a caption line
+below. The frame where a new stage was planned
 has a coloured border, so stage changes show. ``write_video`` encodes the frames with opencv
 (MPEG-4), or writes a GIF (Pillow) or a PNG strip where no encoder opens.
 """
@@ -93,8 +94,11 @@ def _map_panel(view: dict, path: np.ndarray, value: bool) -> np.ndarray:
         if v is None:
             base = np.zeros((H, W, 3), np.uint8)
         else:
+            # the square root of each cell's share of the maximum: the product of three layers
+            # is small but at its peaks, and the root shows where it is not
             top = float(np.max(v)) or 1.0
-            grey = np.clip(255.0 * np.asarray(v, np.float32) / top, 0, 255).astype(np.uint8)
+            share = np.sqrt(np.clip(np.asarray(v, np.float32) / top, 0.0, 1.0))
+            grey = (255.0 * share).astype(np.uint8)
             base = cv2.applyColorMap(grey, cv2.COLORMAP_VIRIDIS)[..., ::-1]
     else:
         base = np.full((H, W, 3), 255, np.uint8)
