@@ -34,7 +34,8 @@ import numpy as np
 import yaml
 
 from eval.agent import BatchAgent, EpisodeJob
-from eval.run.config import EvalConfig, config_to_dict, planner_params, protocol_of
+from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, config_to_dict, planner_params,
+                             protocol_of)
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
 from eval.run.progress import Progress
 from eval.run.report import METRICS, _figure, _md_table, _save, summarize, write_summary
