@@ -147,7 +147,7 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
            "1314 / 1326 / 1338 / 1355 | 40 / 80 / 120 / 151 | 3 |" in sc
     assert "| procedural:100 | 100 (10) | warm | 10.0 | 39.5 | 990 | 0.90x |" in sc
     assert "| procedural:10 | 10 (10) | warm | 10.0 | 39.5 | 1100 | 1.00x |" in sc
-    assert "memory (MB) at each tenth" not in sc  # curves of one sample reach no tenth
+    assert "memory (MB) of each run" not in sc  # runs of 48 episodes: no slope
     long = rendered["scale-long"]
     assert "| procedural:1000 | 1000 (10) | cold |" in long
     # at 200, 400, ..., 2000 episodes; from 500 on: 1100 to 1130, 2 MB per 100 episodes

@@ -143,17 +143,24 @@ def scale_table(result: dict | list) -> str:
                      f"{reached} | {steps} |")
     curves = [line for r in rows if (line := memory_curve(r))]
     if curves:
-        lines += ["", "memory (MB) at each tenth of a run's episodes; after warm-up (the last "
-                      "three quarters of the episodes) its range and least-squares slope:", ""]
+        lines += ["", f"memory (MB) of each run of {LONG_RUN} episodes or more at every tenth of "
+                      "its episodes; after warm-up (the last three quarters of the episodes) its "
+                      "range and least-squares slope:", ""]
         lines += curves
     return "\n".join(lines)
 
 
+LONG_RUN = 500  # episodes: a shorter run's slope per 1,000 episodes says nothing
+
+
 def memory_curve(row: dict) -> str | None:
-    """One line: the resident set at each tenth of ``row``'s episodes (from its ``rss_curve`` of
-    (seconds, records, MB) samples) and, over the last three quarters, its range and its slope in
-    MB per 1,000 episodes; None for a curve that does not reach every tenth."""
+    """One line for a run of ``LONG_RUN`` episodes or more: the resident set at each tenth of
+    ``row``'s episodes (from its ``rss_curve`` of (seconds, records, MB) samples) and, over the
+    last three quarters, its range and its slope in MB per 1,000 episodes; None for a shorter run
+    or a curve that does not reach every tenth."""
     curve, done = row.get("rss_curve") or [], row["episodes"]
+    if done < LONG_RUN:
+        return None
     tenths = [next((m for _, n, m in curve if n >= q * done / 10), None) for q in range(1, 11)]
     after = [(n, m) for _, n, m in curve if n >= done / 4]
     if None in tenths or len(after) < 2:
