@@ -288,7 +288,7 @@ class BatchAgent:
         s = _Slot(job=job, house=house, scene=scene, main=spec.main, sub=spec.sub,
                   todo=self.settings.turns_per_scan, rng=np.random.default_rng(job.seed),
                   want_snapshot=snapshot,
-                  log=ActionLog(tuple(map(float, ep.start_position)), float(ep.start_yaw)))
+                  log=ActionLog())
         s.positions.append(np.asarray(ep.start_position, np.float32))
         self.slots[slot] = s
         for row, value in zip(jax.tree_util.tree_leaves(self.params),
@@ -635,12 +635,14 @@ class BatchAgent:
             if not has_goal[k]:  # nothing to go to: wander, then look again
                 s.phase, s.todo = RECOVER, cfg.recovery_steps
                 s.recovery_turn = TURN_LEFT if s.rng.random() < 0.5 else TURN_RIGHT
-            if s.want_snapshot and s.snapshot is None:
-                s.snapshot = self._snapshot(b, k, entities, poses[k], headings[k], explore[k],
-                                            goal[k], use_goal[k])
-            if self.observer is not None:
-                s.value = self._value_map(b, k, entities, poses[k], headings[k], explore[k],
-                                          goal[k], use_goal[k])
+            wants_snapshot = s.want_snapshot and s.snapshot is None
+            if wants_snapshot or self.observer is not None:
+                inputs, plan = self._stage_layers(b, k, entities, poses[k], headings[k],
+                                                  explore[k], goal[k], use_goal[k])
+                if wants_snapshot:
+                    s.snapshot = self._snapshot(b, inputs, plan)
+                if self.observer is not None:
+                    s.value = np.asarray(plan.layers.total)
 
     def _decide(self, rows: list[int], poses: np.ndarray) -> dict:
         """The reasoning backend's decisions for the slots ``rows`` (map-frame ``poses`` f32[E, 3]):
@@ -802,27 +804,21 @@ class BatchAgent:
     def _goal_spec(self, s: _Slot) -> GoalSpec:
         return GoalSpec(goal=s.job.episode.object_category, main=s.main, sub=s.sub)
 
-    def _value_map(self, b, k, entities, pose, heading, explore, goal, use_goal) -> np.ndarray:
-        """f32[h_m, w_m]: the fused value map of slot ``b``'s stage plan (``k``: its row in the
-        stage's ``entities``) on its own map."""
-        one = jax.tree_util.tree_map(lambda x: x[k], entities)
-        params = jax.tree_util.tree_map(lambda x: x[b], self.params)
-        plan = self.planner.layers(*self._maps(b, "obstacle", "unknown"), one, pose, heading,
-                                   explore, goal, use_goal, params)
-        return np.asarray(plan.layers.total)
+    def _stage_layers(self, b, k, entities, pose, heading, explore, goal, use_goal) -> tuple:
+        """Slot ``b``'s stage plan again on its own map, with its value layers (``k``: its row
+        in the stage's ``entities``): (the inputs, as ``planner.layers`` takes them; the plan)."""
+        inputs = (*self._maps(b, "obstacle", "unknown"),
+                  jax.tree_util.tree_map(lambda x: x[k], entities), pose, heading, explore, goal,
+                  use_goal, jax.tree_util.tree_map(lambda x: x[b], self.params))
+        return inputs, self.planner.layers(*inputs)
 
-    def _snapshot(self, b, k, entities, pose, heading, explore, goal, use_goal) -> dict:
+    def _snapshot(self, b: int, inputs: tuple, plan) -> dict:
         """The value layers of slot ``b``'s first decision, for the report's figure, and the
-        stage's inputs (``recorded_stage.stage_arrays``)."""
-        one = jax.tree_util.tree_map(lambda x: x[k], entities)
-        maps = self._maps(b, "obstacle", "unknown")
-        params = jax.tree_util.tree_map(lambda x: x[b], self.params)
-        plan = self.planner.layers(*maps, one, pose, heading, explore, goal, use_goal, params)
+        stage's ``inputs`` (``_stage_layers``) to plan it again (``recorded_stage.stage_arrays``)."""
         layers = {name: np.asarray(v) for name, v in plan.layers._asdict().items()}
-        # the stage's inputs too, to plan it again (eval.agent.recorded_stage)
-        stage = stage_arrays(*maps, one, pose, heading, explore, goal, use_goal, params)
-        return {**layers, **stage, "pose": pose.copy(), "goal": np.asarray(plan.goal),
-                "origin": np.zeros(2, np.float32), "cell_size": self.cell,
+        return {**layers, **stage_arrays(*inputs), "pose": inputs[3].copy(),
+                "goal": np.asarray(plan.goal), "origin": np.zeros(2, np.float32),
+                "cell_size": self.cell,
                 "title": f"{self.slots[b].job.key}: {self.slots[b].job.episode.object_category}"}
 
     # ------------------------------------------------------------------ ends
@@ -846,7 +842,7 @@ class BatchAgent:
         ep = job.episode
         so_far = {} if b is None else {name: getattr(self.sim, name)[b].item()
                                        for name in ("num_steps", "path_length", "collisions")}
-        log = (s.log.fields(self.sim.position[b], self.sim.yaw[b])
+        log = (s.log.fields(ep, self.sim.position[b], self.sim.yaw[b])
                if s is not None and b is not None else None)
         return episode_record(
             ep.episode_id, ep.scene_id, ep.object_category, ep.geodesic_distance, **so_far,
@@ -872,7 +868,7 @@ class BatchAgent:
             stop_reason="stop" if bool(sim.called_stop) else "max_steps",
             num_steps=sim.num_steps, path_length=sim.path_length, collisions=sim.collisions,
             stages=s.stage, judge_attempts=s.judge_attempts, fallbacks=s.fallbacks,
-            log=s.log.fields(sim.position, sim.yaw))
+            log=s.log.fields(ep, sim.position, sim.yaw))
         self.slots[b] = None
         self.pool.release(s.house)
         return EpisodeOutcome(s.job, record, np.stack(s.positions), s.snapshot)

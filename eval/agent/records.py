@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 
 from eval.world.action_replay import encode_actions
+from eval.world.episodes import Episode
 from eval.world.metrics import EpisodeMetrics
 
 __all__ = ["ActionLog", "episode_record"]
@@ -20,25 +21,22 @@ __all__ = ["ActionLog", "episode_record"]
 
 @dataclasses.dataclass
 class ActionLog:
-    """What replays an episode: its start pose, every action, the step at which each stage was
-    planned, and the pose it ended at (to check a replay against).
+    """What replays an episode from its start pose: every action, and the step at which each
+    stage was planned.
 
     Attributes:
-      start_position: (x, y) metres, world frame.
-      start_yaw: radians.
       actions: one per step, habitat-lab's ids.
       stage_starts: for each stage plan, the number of actions taken before it.
     """
 
-    start_position: tuple[float, float]
-    start_yaw: float
     actions: list[int] = dataclasses.field(default_factory=list)
     stage_starts: list[int] = dataclasses.field(default_factory=list)
 
-    def fields(self, position, yaw) -> dict:
-        """The record's keys for this log, ending at pose (``position`` (x, y), ``yaw``)."""
-        return {"start_position": [float(v) for v in self.start_position],
-                "start_yaw": float(self.start_yaw), "actions": encode_actions(self.actions),
+    def fields(self, episode: Episode, position, yaw) -> dict:
+        """The record's keys for this log of ``episode``, ending at pose (``position`` (x, y),
+        ``yaw``; to check a replay against)."""
+        return {"start_position": [float(v) for v in episode.start_position],
+                "start_yaw": float(episode.start_yaw), "actions": encode_actions(self.actions),
                 "stage_starts": list(self.stage_starts),
                 "final_position": [float(v) for v in position], "final_yaw": float(yaw)}
 

@@ -17,6 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from eval.world.drawing import map_pixel
+
 
 __all__ = ["PANEL", "compose", "write_video", "ACTION_NAMES"]
 
@@ -77,13 +79,6 @@ def _first_person(view: dict, goal_labels) -> np.ndarray:
     return img
 
 
-def _to_pixel(xy, corner, cell: float, scale: float, height: int) -> tuple[int, int]:
-    """A world point on a map panel (row 0 at the top: y grows upwards)."""
-    j = (xy[0] - corner[0]) / cell * scale
-    i = (xy[1] - corner[1]) / cell * scale
-    return int(round(j)), int(round(height - 1 - i))
-
-
 def _map_panel(view: dict, path: np.ndarray, value: bool) -> np.ndarray:
     """The agent's map (``value`` False) or the stage's fused value map, ``PANEL`` high, with
     the path, the pose and g_mid."""
@@ -109,7 +104,7 @@ def _map_panel(view: dict, path: np.ndarray, value: bool) -> np.ndarray:
     img = np.ascontiguousarray(cv2.resize(base[::-1], (width, PANEL),
                                           interpolation=cv2.INTER_NEAREST))
     corner, cell = view["corner"], view["cell"]
-    px = lambda xy: _to_pixel(xy, corner, cell, scale, PANEL)  # noqa: E731
+    px = lambda xy: map_pixel(xy, corner, cell, H, scale)  # noqa: E731
     if not value and len(path) > 1:
         cv2.polylines(img, [np.array([px(p) for p in path], np.int32)], False, _PATH, 1,
                       cv2.LINE_AA)

@@ -14,18 +14,23 @@ import numpy as np
 from eval.world.scenes import Scene
 from eval.world.scenes.vocabulary import CATEGORIES, DOOR, FLOOR, VOID, WALL, palette
 
-__all__ = ["topdown_image", "first_person_image", "save_png"]
+__all__ = ["topdown_image", "first_person_image", "save_png", "map_pixel"]
 
 _START = (20, 120, 255)
 _GOAL = (230, 40, 40)
 
 
-def _to_pixel(scene: Scene, xy: np.ndarray, scale: int) -> tuple[int, int]:
-    """World (x, y) to the (column, row) pixel of a flipped, ``scale``-times enlarged map."""
-    c = scene.grid.cell_size
-    col = (xy[0] - scene.grid.origin[0]) / c * scale
-    row = (scene.grid.shape[0] - (xy[1] - scene.grid.origin[1]) / c) * scale
+def map_pixel(xy, origin, cell: float, rows: int, scale: float) -> tuple[int, int]:
+    """World (x, y) to the (column, row) pixel of a map of ``rows`` cells of ``cell`` metres
+    whose lower-left corner is ``origin``, flipped (row 0 at the top: y grows upwards) and
+    enlarged ``scale`` times."""
+    col = (xy[0] - origin[0]) / cell * scale
+    row = (rows - (xy[1] - origin[1]) / cell) * scale
     return int(round(col)), int(round(row))
+
+
+def _to_pixel(scene: Scene, xy: np.ndarray, scale: int) -> tuple[int, int]:
+    return map_pixel(xy, scene.grid.origin, scene.grid.cell_size, scene.grid.shape[0], scale)
 
 
 def _legend(categories: list[int], colours: np.ndarray, height: int) -> np.ndarray:
