@@ -69,9 +69,12 @@ reasoning:
     model: gpt-4o-mini
     api_key_env: OPENAI_API_KEY   # NAME of the environment variable with the key, never the key
     timeout: 30.0            # seconds per request
-    retries: 3
+    retries: 2               # attempts after a request's first failure
     cache_path: null         # reply cache file; null for none
     judge_with_images: false
+    max_tokens: null         # per reply; null: sized to the reply's schema
+    concurrency: 8           # requests in flight together
+    response_format: json_schema   # then json_object+schema, json_object where refused
 
 agent:
   scan_turns: 0              # initial scan; 0: one full turn at the protocol's turn angle

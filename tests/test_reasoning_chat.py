@@ -12,8 +12,9 @@ import pytest
 
 from eval.world.scenes.vocabulary import category_id
 from perception.gssl import MAIN, NODE, SUB
-from perception.reasoning import (ChatError, ChatReasoner, EntityView, GoalSpec, JudgeRequest,
-                                  SimulatedJudge, StageQuery, make_reasoner)
+from perception.reasoning import (DIRECTIONS, ChatError, ChatReasoner, EntityView, GoalSpec,
+                                  JudgeRequest, SimulatedJudge, StageQuery, make_reasoner)
+from perception.reasoning.chat import decision_schema, reply_tokens
 
 BED, PILLOW, TABLE = (category_id(n) for n in ("bed", "pillow", "table"))
 KEY_ENV, SECRET = "MVPNAV_TEST_CHAT_KEY", "sk-test-9f8e7d6c5b4a"
@@ -22,29 +23,37 @@ KEY_ENV, SECRET = "MVPNAV_TEST_CHAT_KEY", "sk-test-9f8e7d6c5b4a"
 class Server:
     """A chat-completions server on 127.0.0.1 answering from a script of replies.
 
-    Each reply is ``(status, content, delay)``: an HTTP status, the assistant message's content
-    (a str; a dict is JSON-encoded) and seconds to sleep first. The last reply repeats.
+    Each reply is ``(status, content, delay, extra)``: an HTTP status, the assistant message's
+    content (a str; a dict is JSON-encoded), seconds to sleep first, and ``extra`` with
+    ``finish_reason`` (default "stop") and response ``headers``. The last reply repeats. A
+    ``respond(body)`` function, when set, gives each request's reply instead.
     """
 
     def __init__(self):
-        self.script, self.requests = [], []
+        self.script, self.requests, self.respond = [], [], None
+        self.lock = threading.Lock()
         server = self
 
         class Handler(BaseHTTPRequestHandler):
             def do_POST(self):
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-                server.requests.append({"path": self.path, "body": body,
-                                        "auth": self.headers.get("Authorization")})
-                status, content, delay = server.script[min(len(server.requests),
-                                                           len(server.script)) - 1]
+                with server.lock:
+                    server.requests.append({"path": self.path, "body": body,
+                                            "auth": self.headers.get("Authorization")})
+                    n = len(server.requests)
+                status, content, delay, extra = (
+                    server.respond(body) if server.respond is not None
+                    else server.script[min(n, len(server.script)) - 1])
                 time.sleep(delay)
                 if not isinstance(content, str):
                     content = json.dumps(content)
                 payload = json.dumps({"id": "x", "object": "chat.completion", "choices": [
                     {"index": 0, "message": {"role": "assistant", "content": content},
-                     "finish_reason": "stop"}]}).encode()
+                     "finish_reason": extra.get("finish_reason", "stop")}]}).encode()
                 try:
                     self.send_response(status)
+                    for name, value in extra.get("headers", {}).items():
+                        self.send_header(name, value)
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(payload)))
                     self.end_headers()
@@ -60,8 +69,8 @@ class Server:
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
         threading.Thread(target=self.httpd.serve_forever, args=(0.01,), daemon=True).start()
 
-    def reply(self, *contents, status=200, delay=0.0):
-        self.script += [(status, c, delay) for c in contents]
+    def reply(self, *contents, status=200, delay=0.0, **extra):
+        self.script += [(status, c, delay, extra) for c in contents]
         return self
 
 
@@ -79,7 +88,7 @@ def fallback():
 
 def chat(server, **kw):
     kw = {"base_url": server.url, "model": "test-model", "api_key_env": KEY_ENV, "timeout": 2.0,
-          "retries": 3, "backoff": 0.001, "fallback": fallback(), **kw}
+          "retries": 2, "backoff": 0.001, "fallback": fallback(), **kw}
     return ChatReasoner(**kw)
 
 
@@ -122,7 +131,11 @@ def test_valid_reply_becomes_the_decision(server):
     body = request["body"]
     assert request["path"] == "/v1/chat/completions"
     assert body["model"] == "test-model" and body["temperature"] == 0
-    assert body["response_format"] == {"type": "json_object"}
+    assert body["max_tokens"] == reply_tokens(["main_3", "sub_5"])
+    schema = body["response_format"]["json_schema"]["schema"]
+    assert body["response_format"]["type"] == "json_schema"
+    assert schema == decision_schema(["main_3", "sub_5"], ["main_3", "sub_5", "node_8", "main_9"])
+    assert schema["properties"]["scores"]["required"] == ["main_3", "sub_5"]
     assert [m["role"] for m in body["messages"]] == ["system", "user"]
     user = json.loads(body["messages"][1]["content"])
     assert user["goal"] == "bed" and user["sub_targets"] == ["pillow"]
@@ -184,7 +197,7 @@ def test_timeout_is_retried(server):
 
 def test_repeated_timeouts_fall_back_with_the_reason(server):
     server.reply(GOOD, delay=0.5)
-    d = chat(server, timeout=0.2, retries=2).decide([stage_query()])[0]
+    d = chat(server, timeout=0.2, retries=1).decide([stage_query()])[0]
     assert d.fallback == "chat: timeout after 0.2 s after 2 attempts"
 
 
@@ -201,7 +214,7 @@ def test_connection_refused_falls_back(server):
     url = server.url
     server.httpd.shutdown()
     server.httpd.server_close()
-    d = ChatReasoner(base_url=url, retries=2, backoff=0.001, fallback=fallback()).decide(
+    d = ChatReasoner(base_url=url, retries=1, backoff=0.001, fallback=fallback()).decide(
         [stage_query()])[0]
     assert d.fallback.startswith("chat: connection error")
 
@@ -209,7 +222,7 @@ def test_connection_refused_falls_back(server):
 def test_backoff_grows_exponentially(server):
     server.reply("down", status=500)
     start = time.perf_counter()
-    chat(server, backoff=0.1, retries=3).decide([stage_query()])
+    chat(server, backoff=0.1, retries=2).decide([stage_query()])
     assert time.perf_counter() - start >= 0.1 + 0.2
 
 
@@ -241,7 +254,7 @@ def test_a_cached_reply_that_no_longer_validates_is_asked_again(server, tmp_path
 
 def test_invalid_replies_are_not_cached(server):
     server.reply("{}", GOOD)
-    r = chat(server, retries=1)
+    r = chat(server, retries=0)
     assert r.decide([stage_query()])[0].fallback is not None
     assert r.decide([stage_query()])[0].fallback is None
     assert len(server.requests) == 2
@@ -309,3 +322,111 @@ def test_judge_falls_back_on_bad_replies_and_without_images(server):
 def test_make_reasoner_chat_defaults_to_the_cooccurrence_fallback():
     r = make_reasoner("chat", base_url="http://127.0.0.1:9/v1")
     assert r.name == "chat" and r.fallback.name == "cooccurrence" and "gpt-4o-mini" in r.description
+
+
+def test_a_server_that_refuses_json_schema_gets_json_object_from_then_on(server):
+    def respond(body):
+        if body["response_format"]["type"] == "json_schema":
+            return 400, "response_format json_schema is not supported", 0.0, {}
+        return 200, GOOD, 0.0, {}
+
+    server.respond = respond
+    r = chat(server)
+    assert r.decide([stage_query()])[0].fallback is None
+    assert r.decide([stage_query("scene/ep1")])[0].fallback is None  # the cache: same messages
+    r.decide([StageQuery(**{**vars(stage_query()), "frontier": np.ones(3, np.float32)})])
+    formats = [q["body"]["response_format"]["type"] for q in server.requests]
+    assert formats == ["json_schema", "json_object", "json_object"]
+    assert "schema" in server.requests[-1]["body"]["response_format"]
+    stats = r.stats()
+    assert stats["response_format"] == "json_object+schema"
+    assert stats["response_format_note"] == "json_schema refused (HTTP 400)"
+    assert (stats["requests"], stats["valid_replies"], stats["cache_hits"]) == (3, 2, 1)
+
+
+def test_a_server_that_refuses_any_schema_gets_plain_json_object(server):
+    def respond(body):
+        if body["response_format"] != {"type": "json_object"}:
+            return 422, "unknown field", 0.0, {}
+        return 200, GOOD, 0.0, {}
+
+    server.respond = respond
+    r = chat(server)
+    assert r.decide([stage_query()])[0].fallback is None
+    assert len(server.requests) == 3 and r.stats()["response_format"] == "json_object"
+
+
+def test_a_400_that_json_object_does_not_mend_keeps_json_schema(server):
+    server.reply("bad request", status=400)
+    r = chat(server, retries=0)
+    assert r.decide([stage_query()])[0].fallback == "chat: HTTP 400 after 1 attempt"
+    assert r.stats()["response_format"] == "json_schema"
+
+
+def test_a_reply_cut_at_max_tokens_is_invalid(server):
+    server.reply(GOOD, finish_reason="length")
+    r = chat(server, max_tokens=40)
+    d = r.decide([stage_query()])[0]
+    assert d.fallback == "chat: invalid reply (cut at max_tokens: 40) after 3 attempts"
+    assert {q["body"]["max_tokens"] for q in server.requests} == {40}
+    assert r.stats()["failures"] == {"invalid reply (cut at max_tokens)": 3}
+
+
+def test_rate_limits_wait_for_retry_after(server):
+    server.reply("slow down", status=429, headers={"Retry-After": "0.4"}).reply(GOOD)
+    start = time.perf_counter()
+    r = chat(server, backoff=0.001)
+    assert r.decide([stage_query()])[0].fallback is None
+    assert time.perf_counter() - start >= 0.4
+    assert r.stats()["failures"] == {"HTTP 429": 1}
+
+
+def frontier_query(k: int) -> StageQuery:
+    """Query ``k``: its frontier is largest, 3 + k metres, in direction ``k % 3``."""
+    frontier = np.full(3, 0.5, np.float32)
+    frontier[k % 3] = 3.0 + k
+    return StageQuery(**{**vars(stage_query(f"scene/ep{k}")), "frontier": frontier})
+
+
+def test_requests_are_in_flight_together_and_answers_keep_their_order(server):
+    delays = [0.45, 0.05, 0.3, 0.15, 0.4, 0.1]  # finish out of order
+
+    def respond(body):
+        frontier = json.loads(body["messages"][1]["content"])["unexplored_frontier_m"]
+        best = max(frontier, key=frontier.get)
+        k = round(frontier[best] - 3.0)
+        return 200, {**GOOD, "mode": "explore", "target": None, "direction": best}, delays[k], {}
+
+    server.respond = respond
+    queries = [frontier_query(k) for k in range(6)]
+    start = time.perf_counter()
+    together = chat(server, concurrency=6).decide(queries)
+    parallel = time.perf_counter() - start
+    assert [d.direction for d in together] == [DIRECTIONS[k % 3] for k in range(6)]
+    assert all(d.fallback is None for d in together)
+    assert parallel < 0.9 * sum(delays) / 2
+    start = time.perf_counter()
+    one_by_one = chat(server, concurrency=1).decide(queries)
+    assert time.perf_counter() - start >= sum(delays)
+    assert [d.direction for d in one_by_one] == [d.direction for d in together]
+    stats = chat(server).stats()
+    assert stats["requests"] == 0 and stats["latency_s"] is None
+
+
+def test_stats_count_requests_failures_and_latency(server):
+    server.reply("oops", status=500).reply(GOOD, delay=0.2)
+    r = chat(server)
+    r.decide([stage_query()])
+    r.decide([stage_query()])  # a cache hit
+    stats = r.stats()
+    assert (stats["requests"], stats["valid_replies"], stats["cache_hits"],
+            stats["fallbacks"]) == (2, 1, 1, 0)
+    assert stats["failures"] == {"HTTP 500": 1}
+    assert 0.2 <= stats["latency_s"]["max"] < 2.0
+    assert stats["latency_s"]["median"] <= stats["latency_s"]["p95"] <= stats["latency_s"]["max"]
+
+
+def test_the_config_knows_every_response_format():
+    from eval.run.config import CHAT_FORMATS
+    from perception.reasoning.chat import _FORMATS
+    assert CHAT_FORMATS == _FORMATS

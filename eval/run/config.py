@@ -58,6 +58,7 @@ __all__ = [
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 REASONING_BACKENDS = ("cooccurrence", "embedding", "uniform", "chat")
+CHAT_FORMATS = ("json_schema", "json_object+schema", "json_object")  # perception.reasoning.chat
 
 
 class ConfigError(ValueError):
@@ -156,15 +157,24 @@ class ChatConfig:
       timeout: seconds per request; retries: attempts after the first failure.
       cache_path: a reply cache file, or None for no cache.
       judge_with_images: send the judge step's frames with the prompt.
+      max_tokens: the most tokens a stage reply may take; None: sized to the reply's schema
+        (``perception.reasoning.chat.reply_tokens``).
+      concurrency: requests in flight together.
+      response_format: "json_schema" (the reply's JSON Schema; where the server refuses it,
+        "json_object+schema", then "json_object"), "json_object+schema" (llama-cpp-python's
+        server's form) or "json_object" (JSON mode, no schema).
     """
 
     base_url: str = "https://api.openai.com/v1"
     model: str = "gpt-4o-mini"
     api_key_env: str = "OPENAI_API_KEY"
     timeout: float = 30.0
-    retries: int = 3
+    retries: int = 2
     cache_path: str | None = None
     judge_with_images: bool = False
+    max_tokens: int | None = None
+    concurrency: int = 8
+    response_format: str = "json_schema"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -411,7 +421,7 @@ _AT_LEAST_1 = ("run.num_scenes", "run.episodes", "run.batch_size", "run.checkpoi
                "agent.stage_max_frames", "agent.stage_max_steps", "agent.judge_max_turns",
                "agent.judge_frames",
                "agent.stuck_steps", "agent.planner_entities", "perception.occupancy_stride",
-               "perception.gssl_capacity")
+               "perception.gssl_capacity", "reasoning.chat.concurrency")
 _AT_LEAST_0 = ("agent.scan_turns", "agent.min_stage_steps", "agent.recovery_steps",
                "agent.blocked_steps",
                "agent.value_map_snapshots", "agent.trajectory_samples", "reasoning.chat.retries",
@@ -477,6 +487,10 @@ def _validate(cfg: EvalConfig) -> EvalConfig:
                           "(letters, digits, _), never the key itself")
     _check(r.chat.base_url.startswith(("http://", "https://")), "reasoning.chat.base_url",
            r.chat.base_url, "an http:// or https:// URL")
+    _check(r.chat.max_tokens is None or r.chat.max_tokens >= 1, "reasoning.chat.max_tokens",
+           r.chat.max_tokens, "at least 1, or null (sized to the reply's schema)")
+    _check(r.chat.response_format in CHAT_FORMATS, "reasoning.chat.response_format",
+           r.chat.response_format, f"one of {', '.join(CHAT_FORMATS)}")
     _check(bool(cfg.run.out), "run.out", cfg.run.out, "a non-empty path")
     return cfg
 

@@ -157,6 +157,9 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
         "compilations": {"step per pool shape": dict(agent.traces),
                          "stage solver crop shapes": sorted("x".join(map(str, k))
                                                             for k in agent.planner._stages)},
+        # a backend that calls a model counts its requests (this process's, not a resumed
+        # run's earlier ones)
+        "reasoning": reasoner.stats() if hasattr(reasoner, "stats") else None,
     }
     write_summary(out, summary)
     records = files.read_records()

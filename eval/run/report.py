@@ -250,6 +250,9 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
                                [[k, str(v)] for k, v in summary["fallback_counts"].items()]))
     parts.append(_md_table(["stop reason", "count"],
                            [[k, str(v)] for k, v in summary["stop_reasons"].items()]))
+    requests = (summary.get("run") or {}).get("reasoning")
+    if requests:
+        parts += _requests(requests)
     if records:
         parts += _failures(out_dir, records, videos or {})
     if plots:
@@ -269,6 +272,27 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
     path = out_dir / "report.md"
     path.write_text("\n\n".join(parts) + "\n")
     return path
+
+
+def _requests(stats: dict) -> list[str]:
+    """The report's lines on a model backend's requests (``ChatReasoner.stats``)."""
+    latency = stats["latency_s"]
+    answered = stats["requests"]
+    share = f" ({100.0 * stats['valid_replies'] / answered:.0f}%)" if answered else ""
+    lines = [f"{answered} request(s) answered, {stats['valid_replies']} valid repl(ies){share}, "
+             f"{stats['cache_hits']} cache hit(s), {stats['fallbacks']} answered by the fallback; "
+             f"{stats['concurrency']} in flight at most; response format "
+             f"{stats['response_format']}"
+             + (f" ({stats['response_format_note']})" if stats["response_format_note"] else "")
+             + "."]
+    if latency:
+        lines.append(f"Latency per request: median {latency['median']:.2f} s, 95th percentile "
+                     f"{latency['p95']:.2f} s, longest {latency['max']:.2f} s.")
+    parts = [f"## Reasoning requests ({stats['model']})", " ".join(lines)]
+    if stats["failures"]:
+        parts.append(_md_table(["failed attempt", "count"],
+                               [[k, str(v)] for k, v in stats["failures"].items()]))
+    return parts
 
 
 def _failures(out_dir: Path, records: list[dict], videos: Mapping[str, str]) -> list[str]:
