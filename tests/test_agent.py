@@ -309,18 +309,9 @@ def test_slots_with_their_own_params_give_the_records_of_agents_with_those_param
         ep = episodes[k]
         return EpisodeJob(f"{ep.scene_id}/{ep.episode_id}", ep, house[0], 7 + k, params)
 
-    def run(agent, jobs):
-        for slot, j in enumerate(jobs):
-            agent.start(slot, j)
-        done = {}
-        while len(done) < len(jobs):
-            done |= {o.job.key: o for o in agent.step()}
-        return {k: ({f: v for f, v in o.record.items() if not f.endswith("_s")}, o.trajectory)
-                for k, o in done.items()}
-
-    pair = run(_agent(house, base, batch_size=2), [job(0, other), job(1)])
-    alone_other = run(_agent(house, dataclasses.replace(base, params=other)), [job(0)])
-    alone_base = run(_agent(house, base), [job(0)])
+    pair = _records(_agent(house, base, batch_size=2), [job(0, other), job(1)])
+    alone_other = _records(_agent(house, dataclasses.replace(base, params=other)), [job(0)])
+    alone_base = _records(_agent(house, base), [job(0)])
     key = job(0).key
     assert pair[key][0] == alone_other[key][0]
     np.testing.assert_array_equal(pair[key][1], alone_other[key][1])
@@ -328,3 +319,96 @@ def test_slots_with_their_own_params_give_the_records_of_agents_with_those_param
     # a job may not change a compiled shape
     with pytest.raises(ValueError, match="window_radius"):
         _agent(house, base)._start(0, job(0, base.params.replace(window_radius=2.0)), False)
+
+
+class _LateAnswers:
+    """The co-occurrence prior behind ``submit``, as a server answers: each decision after a
+    random delay, and those of the episodes in ``held`` only once ``release`` is set."""
+
+    name, description = "late-prior", "the co-occurrence prior, answered late"
+
+    def __init__(self, held=()):
+        import concurrent.futures
+        import random
+        import threading
+
+        self.prior = make_reasoner("cooccurrence")
+        self.pool = concurrent.futures.ThreadPoolExecutor(4)
+        self.held, self.release = set(held), threading.Event()
+        self.rng = random.Random(0)
+
+    def parse_goal(self, goal):
+        return self.prior.parse_goal(goal)
+
+    def verify(self, request):
+        return self.prior.verify(request)
+
+    def decide(self, queries):
+        return self.prior.decide(queries)
+
+    def submit(self, queries):
+        import time
+
+        def answer(query, delay):
+            if query.episode_key in self.held:
+                self.release.wait()
+            time.sleep(delay)
+            return self.prior.decide([query])[0]
+
+        return [self.pool.submit(answer, q, self.rng.uniform(0.0, 0.03)) for q in queries]
+
+
+def _records(agent, jobs):
+    """Every job's record (timings left out) and path, ``jobs`` started in slots 0, 1, ..."""
+    for slot, j in enumerate(jobs):
+        agent.start(slot, j)
+    done = {}
+    while len(done) < len(jobs):
+        done |= {o.job.key: o for o in agent.step()}
+    return {k: ({f: v for f, v in o.record.items() if not f.endswith("_s")}, o.trajectory)
+            for k, o in done.items()}
+
+
+def _jobs(house, n):
+    return [EpisodeJob(f"{e.scene_id}/{e.episode_id}", e, house[0], 11 + k)
+            for k, e in enumerate(sample_episodes(house[0], n, seed=3))]
+
+
+def test_late_decisions_give_the_records_of_decisions_at_once(house):
+    from eval.world.protocol import Protocol
+
+    settings = AgentSettings(protocol=Protocol(max_steps=90))
+    jobs = _jobs(house, 3)
+    at_once = _records(_agent(house, settings, batch_size=3), jobs)
+    late = _records(_agent(house, settings, batch_size=3, reasoner=_LateAnswers()), jobs)
+    assert at_once.keys() == late.keys()
+    for key in at_once:
+        assert late[key][0] == at_once[key][0]
+        np.testing.assert_array_equal(late[key][1], at_once[key][1])
+
+
+def test_a_slot_waiting_for_its_decision_holds_still_while_the_others_step(house):
+    from eval.world.protocol import Protocol
+
+    settings = AgentSettings(protocol=Protocol(max_steps=90))
+    jobs = _jobs(house, 2)
+    reasoner = _LateAnswers(held={jobs[0].key})
+    agent = _agent(house, settings, batch_size=2, reasoner=reasoner)
+    for slot, j in enumerate(jobs):
+        agent.start(slot, j)
+    while agent.slots[0].pending is None:
+        assert not agent.step()
+    waiting_at, other_at = int(agent.sim.num_steps[0]), int(agent.sim.num_steps[1])
+    actions = len(agent.slots[0].log.actions)
+    for _ in range(6):
+        agent.step()
+    assert int(agent.sim.num_steps[0]) == waiting_at and agent.slots[0].pending is not None
+    assert len(agent.slots[0].log.actions) == actions
+    assert agent.slots[1] is None or int(agent.sim.num_steps[1]) == other_at + 6
+    reasoner.release.set()
+    done = {}
+    while len(done) < 2:
+        done |= {o.job.key: o for o in agent.step()}
+    alone = _records(_agent(house, settings, batch_size=2), jobs)
+    for key, outcome in done.items():
+        assert {f: v for f, v in outcome.record.items() if not f.endswith("_s")} == alone[key][0]

@@ -134,7 +134,8 @@ def test_valid_reply_becomes_the_decision(server):
     assert body["max_tokens"] == reply_tokens(["main_3", "sub_5"])
     schema = body["response_format"]["json_schema"]["schema"]
     assert body["response_format"]["type"] == "json_schema"
-    assert schema == decision_schema(["main_3", "sub_5"], ["main_3", "sub_5", "node_8", "main_9"])
+    assert schema == decision_schema(["main_3", "sub_5"], ["main_3", "sub_5"])  # main_9: rejected
+    assert schema["properties"]["target"]["anyOf"][0]["enum"] == ["main_3", "sub_5"]
     assert schema["properties"]["scores"]["required"] == ["main_3", "sub_5"]
     assert [m["role"] for m in body["messages"]] == ["system", "user"]
     user = json.loads(body["messages"][1]["content"])

@@ -19,6 +19,11 @@ ground truth, with noise (``perception.backends.simulated``); the simulated judg
 of the judge frames truly shows the goal category (``JudgeRequest.evidence``), standing in for a
 VLM looking at it. Nothing else reads the scene.
 
+A reasoning backend with ``submit`` (a model behind a server) is asked without waiting: a slot
+whose stage ended holds still, neither stepping nor counting steps, until its decision comes back,
+while the other slots go on; the agent waits only when every busy slot does. An episode's record
+does not depend on when its answers came.
+
 An exception in one episode's own work (its start, perception, reasoning, phase logic, record)
 ends that episode only: its record names the error (``stop_reason`` "error") and the slot takes
 the next episode. The batched kernels serve every slot at once; an exception there stops the run
@@ -28,6 +33,7 @@ Legend: ``B`` slots, ``H, W`` map, ``h, w`` image, ``C`` categories.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 import traceback
@@ -131,6 +137,9 @@ class _Slot:
     direction: str = ""  # the latest explore direction
     verdict: str = ""  # the judge's latest answer
     value: np.ndarray | None = None  # the current stage's fused value map, when observed
+    # its stage decision in flight (a backend with submit): (the future Decision, the entity
+    # view it was asked on); the slot holds still until it is planned
+    pending: tuple[concurrent.futures.Future, object] | None = None
 
 
 class BatchAgent:
@@ -335,10 +344,14 @@ class BatchAgent:
         if not any(s is not None for s in self.slots):
             finished, self._failed = self._failed, []
             return finished
-        staged = [b for b, s in enumerate(self.slots)
-                  if s is not None and s.needs_stage and s.phase == NAVIGATE]
+        staged = [b for b, s in enumerate(self.slots) if s is not None and s.needs_stage
+                  and s.phase == NAVIGATE and s.pending is None]
         if staged:
             self._end_stages(staged)
+        self._plan_decided()
+        if not any(s is not None for s in self.slots):  # every slot failed its stage
+            finished, self._failed = self._failed, []
+            return finished
         # a judge scan or a recovery that fills the buffer: its frames go to the map, the plan
         # waits for the phase's end
         full = [b for b, s in enumerate(self.slots)
@@ -356,22 +369,32 @@ class BatchAgent:
             self._blocked_plan = ~(np.asarray(plan.local_reachable) & np.asarray(plan.floor_ok))
         actions = np.full(self.B, STOP, np.int32)
         for b, s in enumerate(self.slots):
-            if s is not None:
+            if s is not None and s.pending is None:
                 try:
                     actions[b] = self._action(b, s, local[b], plan_action[b] if plan else STOP)
                 except Exception as error:  # noqa: BLE001
                     self._failed.append(self._fail(b, "action", error))
-        for b, s in enumerate(self.slots):
-            if s is not None:
-                s.log.actions.append(int(actions[b]))
+        for b, s in self._moving():
+            s.log.actions.append(int(actions[b]))
+        held = [b for b, s in enumerate(self.slots) if s is not None and s.pending is not None]
+        self.sim.done[held] = True  # held still: the simulator leaves a done episode as it is
+        kept = jax.tree_util.tree_map(lambda x: x[held], self.obs) if held else None
         sim, obs = self._advance(self.pool.arrays, self.sim, actions)
         self.sim = jax.tree_util.tree_map(np.array, sim)
         self.obs = jax.tree_util.tree_map(np.array, obs)  # writable copies, for torch
+        if held:  # as they were: their last frame, not the blank of a done slot
+            self.sim.done[held] = False
+            for now, before in zip(jax.tree_util.tree_leaves(self.obs),
+                                   jax.tree_util.tree_leaves(kept)):
+                now[held] = before
         if self.observer is not None:
-            for b, s in enumerate(self.slots):
-                if s is not None:
-                    self.observer(b, self._step_view(b, s, plan))
+            for b, s in self._moving():
+                self.observer(b, self._step_view(b, s, plan))
         return self._after_step(actions)
+
+    def _moving(self) -> list[tuple[int, _Slot]]:
+        """(slot, its bookkeeping) of the busy slots that are not waiting for a decision."""
+        return [(b, s) for b, s in enumerate(self.slots) if s is not None and s.pending is None]
 
     def _step_view(self, b: int, s: _Slot, plan) -> dict:
         """What slot ``b`` held after its latest step, world frame (copies): the frame (``rgb``
@@ -490,7 +513,7 @@ class BatchAgent:
 
     def _after_step(self, actions: np.ndarray) -> list[EpisodeOutcome]:
         """Frames into the stage buffers, collisions into the maps, stage and episode ends."""
-        active = torch.tensor([s is not None for s in self.slots])
+        active = torch.tensor([s is not None and s.pending is None for s in self.slots])
         o = self.obs
         self.buffer.add(torch.from_numpy(o.rgb), torch.from_numpy(o.camera_pose), active,
                         depth=torch.from_numpy(o.depth), category=torch.from_numpy(o.category),
@@ -501,7 +524,7 @@ class BatchAgent:
         done = np.asarray(self.sim.done)
         finished, self._failed = self._failed, []
         for b, s in enumerate(self.slots):
-            if s is None:
+            if s is None or s.pending is not None:
                 continue
             try:
                 outcome = self._after_slot_step(b, s, poses[b], local[b], bool(collided[b]),
@@ -598,7 +621,48 @@ class BatchAgent:
             self.obstacle[b][view] = obstacle[0].numpy() | self.collision[b][view]
             self.unknown[b][view] = unknown[0].numpy()
         poses = self._local(self._world_poses())[rows]
-        decided = self._decide(rows, poses)
+        submit = getattr(self.reasoner, "submit", None)
+        if submit is None:
+            self._plan_stages(self._decide(rows, poses))
+            return
+        for k, b in enumerate(rows):  # asked now, planned when answered (_plan_decided)
+            try:
+                view = entity_view(self.perception.gssl, b, self._corner(b))
+                self.slots[b].pending = submit([self._query(b, poses[k], view)])[0], view
+            except Exception as error:  # noqa: BLE001
+                self._failed.append(self._fail(b, "reasoning", error))
+
+    def _plan_decided(self) -> None:
+        """Plan the stages of the slots whose decisions came back; while every busy slot waits
+        for one, wait for the first."""
+        while True:
+            waiting = [b for b, s in enumerate(self.slots) if s is not None and s.pending]
+            if not waiting:
+                return
+            if len(waiting) == sum(s is not None for s in self.slots):
+                concurrent.futures.wait([self.slots[b].pending[0] for b in waiting],
+                                        return_when=concurrent.futures.FIRST_COMPLETED)
+            decided = {}
+            for b in waiting:
+                s = self.slots[b]
+                future, view = s.pending
+                if not future.done():
+                    continue
+                s.pending = None
+                try:
+                    decided[b] = view, future.result()
+                except Exception as error:  # noqa: BLE001
+                    self._failed.append(self._fail(b, "reasoning", error))
+            if decided:
+                self._plan_stages(decided)
+            if len(waiting) < sum(s is not None for s in self.slots) or decided:
+                return
+
+    def _plan_stages(self, decided: dict) -> None:
+        """The stage plans of the slots ``decided`` ({slot: (its entity view, its Decision)})."""
+        cfg = self.settings
+        rows = sorted(decided)
+        poses = self._local(self._world_poses())[rows]
         scores = torch.full(self.perception.gssl.score.shape, math.nan)
         scored = torch.zeros_like(scores, dtype=torch.bool)
         aims = {}  # slot: (heading, explore, goal, use_goal) of its stage plan

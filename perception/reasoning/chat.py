@@ -7,11 +7,12 @@ categories, the GSSL JSON (``perception.gssl_json``), the ids to score and the f
 direction; ``temperature`` 0.
 
 Replies are bounded and structured: each request carries ``max_tokens`` (by default sized to its
-reply: ``reply_tokens``) and the reply's JSON Schema as ``response_format`` ``json_schema`` (the
-schema names the ids to score, the modes, the directions and the ids a target may be). A server
-that refuses ``json_schema`` (HTTP 400 or 422) is asked again in the next format that it accepts,
-and gets that one from then on (recorded in ``stats()``): ``json_object`` with the schema beside
-it (llama-cpp-python's server constrains its reply with it), then plain ``json_object``.
+reply: ``reply_tokens``) and the reply's JSON Schema as ``response_format`` ``json_schema``
+(``decision_schema``: the ids to score, the modes, the directions and the ids a target may be). A
+server that refuses ``json_schema`` (HTTP 400 or 422, or a 5xx naming ``response_format``) is
+asked again in the next format that it accepts, and gets that one from then on (recorded in
+``stats()``): ``json_object`` with the schema beside it (llama-cpp-python's server constrains its
+reply with it), then plain ``json_object``.
 
 The reply is validated strictly: a JSON object whose ``scores`` maps every unscored entity id to a
 number in [0, 1], ``mode`` in MODES, ``direction`` in DIRECTIONS and ``target`` an entity id or
@@ -171,6 +172,19 @@ def _png_url(image: np.ndarray) -> str:
 _FORMATS = ("json_schema", "json_object+schema", "json_object")
 
 
+def _refuses_format(err: urllib.error.HTTPError) -> bool:
+    """Whether an error status may be a refusal of the request's ``response_format``: 400 or 422,
+    or a server error whose body names it (llama-cpp-python's server answers an unknown type
+    with HTTP 500 and the validation error)."""
+    if err.code in (400, 422):
+        return True
+    try:
+        body = err.read()
+    except (OSError, http.client.HTTPException):
+        return False
+    return err.code >= 500 and b"response_format" in body
+
+
 def _response_format(fmt: str, schema: dict) -> dict:
     """The ``response_format`` of ``fmt`` (one of ``_FORMATS``) for a reply of ``schema``."""
     if fmt == "json_schema":
@@ -181,17 +195,22 @@ def _response_format(fmt: str, schema: dict) -> dict:
     return {"type": "json_object"}
 
 
-def decision_schema(unscored: Sequence[str], ids: Sequence[str]) -> dict:
-    """The JSON Schema of a stage reply: a score in [0, 1] for each of ``unscored``, a mode, a
-    direction, and a target among ``ids`` or null (what the schema cannot say, that find mode
-    needs a main or sub target, ``_parse_decision`` checks)."""
-    score = {"type": "number", "minimum": 0, "maximum": 1}
+def decision_schema(unscored: Sequence[str], targets: Sequence[str]) -> dict:
+    """The JSON Schema of a stage reply: a score for each of ``unscored``, a mode, a direction,
+    and a target among ``targets`` (the present main and sub entities) or null; with no target to
+    go to, the mode can only be explore. (That find mode needs a target is what it cannot say:
+    ``_parse_decision`` checks it.) A score is one of the tenths 0, 0.1, ..., 1: grammar-based
+    servers (llama.cpp's) drop a number's ``minimum`` and ``maximum`` but keep an ``enum``; the
+    parse takes any number in [0, 1]."""
+    score = {"type": "number", "enum": [round(0.1 * k, 1) for k in range(11)]}
+    target = ({"anyOf": [{"type": "string", "enum": list(targets)}, {"type": "null"}]}
+              if targets else {"type": "null"})
     return {"type": "object", "properties": {
         "scores": {"type": "object", "properties": {i: score for i in unscored},
                    "required": list(unscored), "additionalProperties": False},
-        "mode": {"type": "string", "enum": list(MODES)},
+        "mode": {"type": "string", "enum": list(MODES) if targets else ["explore"]},
         "direction": {"type": "string", "enum": list(DIRECTIONS)},
-        "target": {"anyOf": [{"type": "string", "enum": list(ids)}, {"type": "null"}]}},
+        "target": target},
         "required": ["scores", "mode", "direction", "target"], "additionalProperties": False}
 
 
@@ -368,7 +387,7 @@ class ChatReasoner:
         try:
             response = self._send({**body, "response_format": _response_format(fmt, schema)})
         except urllib.error.HTTPError as err:
-            if err.code not in (400, 422) or fmt not in _FORMATS[:-1]:
+            if fmt not in _FORMATS[:-1] or not _refuses_format(err):
                 raise
             # a server that does not take this format: try the next ones, and keep the first
             # that is accepted (a 400 may mean something else: then none is)
@@ -377,7 +396,7 @@ class ChatReasoner:
                     response = self._send({**body, "response_format": _response_format(other,
                                                                                       schema)})
                 except urllib.error.HTTPError as again:
-                    if again.code not in (400, 422):
+                    if not _refuses_format(again):
                         raise
                     continue
                 with self._lock:
@@ -509,10 +528,13 @@ class ChatReasoner:
         ids = [by_slot[int(s)] for s in query.entities.slot]
         todo = np.isnan(query.entities.score) & ~query.entities.suppressed
         unscored = [i for i, t in zip(ids, todo) if t]
+        kinds = {r["id"]: r["cls_type"] for r in query.gssl_json}
+        targets = [i for i, gone in zip(ids, query.entities.suppressed)
+                   if kinds[i] in ("main", "sub") and not gone]
         parse = functools.partial(self._parse_decision, query=query, ids=ids, unscored=unscored)
         tokens = reply_tokens(unscored) if self.max_tokens is None else self.max_tokens
         return self._complete(self._messages(query, unscored), parse,
-                              decision_schema(unscored, ids), tokens)
+                              decision_schema(unscored, targets), tokens)
 
     def submit(self, queries: Sequence[StageQuery]) -> list[concurrent.futures.Future]:
         """``decide`` without waiting: a future Decision per query, each answered by the model or,

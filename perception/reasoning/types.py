@@ -154,6 +154,10 @@ class Verdict:
 class Reasoner(Protocol):
     """A reasoning backend: goal parsing, per-stage decisions (batched) and judge verification.
 
+    A backend that waits on a server may also have ``submit(queries) -> list[Future[Decision]]``
+    (``ChatReasoner``): the agent then asks and goes on stepping the other slots, and plans a
+    slot's stage when its answer comes back.
+
     Attributes:
       name: short name, as ``make_reasoner`` takes it.
       description: what it is, for reports (a simulated or stand-in backend says so).
