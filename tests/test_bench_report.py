@@ -105,8 +105,28 @@ LONG_CURVE = [[5.0 * n, n, 1000.0 + (n / 5 if n <= 500 else 100 + (n - 500) / 50
               for n in range(0, 2001, 50)]
 LONG = {"stamp": STAMP, "rows": [{**_scale_row("procedural:1000", "cold", 1200.0),
                                   "episodes": 2000, "rss_curve": LONG_CURVE}]}
+def _chat_row(concurrency, eph, valid, failures):
+    return {"backend": "chat", "concurrency": concurrency, "episodes": 8, "wall_s": 28800 / eph,
+            "episodes_per_hour": eph, "sr": 0.5, "spl": 0.2, "errors": 0,
+            "requests": {"backend": "chat", "model": "smollm2", "requests": 40,
+                         "valid_replies": valid, "cache_hits": 0, "fallbacks": 5,
+                         "failures": failures,
+                         "latency_s": {"median": 1.5, "p95": 4.3, "max": 6.0},
+                         "response_format": "json_object+schema",
+                         "response_format_note": "json_schema refused (HTTP 500)",
+                         "concurrency": concurrency}}
+
+
+CHAT = {"stamp": STAMP, "model": "SmolLM2-135M-Instruct.Q4_1.gguf (llama-cpp-python server, 2 "
+                                 "threads)", "episodes": 8, "batch_size": 8, "seed": 5,
+        "scenes": "procedural", "timeout_s": 60.0, "chat_records_agree": True,
+        "rows": [{"backend": "cooccurrence", "concurrency": None, "episodes": 8, "wall_s": 32.0,
+                  "episodes_per_hour": 900.0, "sr": 0.75, "spl": 0.25, "errors": 0,
+                  "requests": None},
+                 _chat_row(1, 60.0, 30, {"timeout after 60 s": 2, "invalid reply (bad mode)": 8}),
+                 _chat_row(8, 120.0, 31, {"invalid reply (bad mode)": 8})]}
 RESULTS = {"kernels": KERNELS, "sim": SIM, "perception": PERCEPTION, "eval": EVAL,
-           "scale": SCALE, "scale-long": LONG, "sweep": SWEEP}
+           "scale": SCALE, "scale-long": LONG, "sweep": SWEEP, "chat": CHAT}
 
 
 def _write_results(folder: Path, names=report.BENCHMARKS) -> Path:
@@ -158,6 +178,12 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
     assert "| `mvpnav eval`, 24 episodes | 24 | 180 | 480 |" in sw
     assert "| `mvpnav sweep`, 3 points x 8 episodes (1 group) | 24 | 150 | 576 |" in sw
     assert "sweep / eval: 1.20x (medians of 2; SPEC configs/sweeps/sigma_theta.yaml" in sw
+    ch = rendered["chat"]
+    assert "| cooccurrence | - | 8 | 900 | 75.0 | 25.0 | - | - | - |" in ch
+    assert "| chat | 1 | 8 | 60 | 50.0 | 20.0 | 30 of 40 (75%) | 1.5 / 4.3 | 5 |" in ch
+    assert "| chat | 8 | 8 | 120 | 50.0 | 20.0 | 31 of 40 (78%) | 1.5 / 4.3 | 5 |" in ch
+    assert "records agree across concurrency" in ch
+    assert "Failed attempts: invalid reply (bad mode) 16, timeout after 60 s 2." in ch
 
 
 def test_bench_sweep_alternates_the_runs_and_reports_medians_and_their_ratio(tmp_path,

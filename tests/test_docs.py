@@ -22,7 +22,7 @@ CHANGELOG = REPO / "CHANGELOG.md"
 # README.md: the sweep block builds the toy map that the embedding block then plans on.
 SEQUENTIAL = {"README.md"}
 NOT_RUN = "# not run:"
-BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep")
+BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat")
 
 FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```[ \t]*$", re.S | re.M)
 

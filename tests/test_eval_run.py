@@ -223,7 +223,11 @@ def test_bench_eval_reports_both_loops_and_their_ratio(tmp_path, capsys):
     assert rates["reference"] == sorted(row["runs"]["reference"])[1]
     assert row["speedup_warm_vs_reference"] == pytest.approx(rates["batched_warm"] / rates["reference"])
     assert json.loads((tmp_path / "eval.json").read_text())["batch_size"] == 2
-    assert "warm batched / reference" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "warm batched / reference" in printed and "action logs: " in printed
+    log = row["action_log"]
+    assert log["steps"] == pytest.approx(row["mean_steps"]["batched"] * row["episodes"])
+    assert 0 < log["share_of_warm_pass"] < 0.02  # the bound, with room to spare
 
 
 def test_bench_eval_refuses_a_pass_whose_records_differ_from_the_first():

@@ -12,6 +12,11 @@ would, about 3 s of a 48-episode pass on this CPU). Every pass must give the fir
 (slots, maps and random streams are reset per episode); a pass that does not is an error. With
 ``repeats`` > 1 the warm pass and the reference alternate that many times and their medians are
 reported (runs on these machines vary by 10% or more).
+
+What the action logs cost (``action_log``): the warm pass's actions and stage starts logged again,
+as the agent logs them (an append per slot and step, the record's fields at the end), timed on
+their own against the warm pass's time; a difference of 2% between two whole runs is below what
+these machines resolve.
 """
 from __future__ import annotations
 
@@ -19,17 +24,20 @@ import dataclasses
 import platform
 import tempfile
 import time
+import types
 from pathlib import Path
 
 import numpy as np
 
 from eval.agent import BatchAgent
+from eval.agent.records import ActionLog
 from eval.bench.report import eval_table
 from eval.bench.stamp import write_result
 from eval.run.config import EvalConfig, backend_specs, protocol_of
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
 from eval.run.evaluate import make_reasoner_from_config, plan_run, settings_from_config
 from eval.run.scheduler import RunFiles, Scheduler
+from eval.world.action_replay import decode_actions
 
 __all__ = ["run"]
 
@@ -57,6 +65,28 @@ def _episodes_per_hour(agent: BatchAgent, catalog, plans, cfg, keys) -> tuple[fl
         wall = time.perf_counter() - t
         files.close()
     return 3600.0 * len(records) / wall, records
+
+
+def _action_log_s(records: list[dict]) -> float:
+    """Seconds (median of 5) to log the actions and stage starts of ``records`` again, as the
+    agent does: an append per step, the record's fields at the end."""
+    logs = [(decode_actions(r["actions"]), r["stage_starts"],
+             types.SimpleNamespace(start_position=r["start_position"], start_yaw=r["start_yaw"]),
+             r["final_position"], r["final_yaw"]) for r in records]
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for actions, starts, episode, position, yaw in logs:
+            log, stages = ActionLog(), iter(starts)
+            stage = next(stages, None)
+            for step, action in enumerate(actions):
+                while stage == step:
+                    log.stage_starts.append(len(log.actions))
+                    stage = next(stages, None)
+                log.actions.append(int(action))
+            log.fields(episode, position, yaw)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
 
 
 def _same_records(loop: str, first: list[dict], again: list[dict]) -> None:
@@ -92,6 +122,7 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
         warm_runs.append(warm)
         ref_runs.append(ref)
     warm, ref = float(np.median(warm_runs)), float(np.median(ref_runs))
+    log_s, warm_s = _action_log_s(records), 3600.0 * len(records) / warm
     row = {
         "machine": f"{platform.processor() or platform.machine()}, {platform.node()}",
         "scenes": r.scenes, "episodes": len(records), "batch_size": r.batch_size,
@@ -103,6 +134,8 @@ def run(cfg: EvalConfig, reference_episodes: int = 4, out: Path = Path("bench-re
                        "reference": float(np.mean([x["num_steps"] for x in ref_records]))},
         "success": {"batched": float(np.mean([x["success"] for x in records])),
                     "reference": float(np.mean([x["success"] for x in ref_records]))},
+        "action_log": {"seconds": log_s, "steps": int(sum(x["num_steps"] for x in records)),
+                       "share_of_warm_pass": log_s / warm_s},
     }
     print(f"{len(records)} episodes of {r.scenes}, batch {r.batch_size}; reference: "
           f"{len(ref_records)} episodes, one at a time, everything recomputed every step"

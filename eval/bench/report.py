@@ -23,14 +23,16 @@ from eval.bench.stamp import describe
 
 __all__ = ["BENCHMARKS", "RESULT_FILES", "TABLES", "ReportError", "kernels_table", "sim_table",
            "perception_table", "eval_table", "scale_table", "memory_curve", "sweep_table",
+           "chat_table",
            "result_path", "load", "render", "splice", "main"]
 
-BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep")
+BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat")
 # where each one's JSON lies in the results folder (the first found); scale-long is a long
 # bench scale run (--out bench-results/scale-long), drawn as scale's table
 RESULT_FILES = {"scale": ("scale/scale.json", "scale.json"),
                 "scale-long": ("scale-long/scale.json",),
-                "sweep": ("sweep/sweep.json", "sweep.json")}
+                "sweep": ("sweep/sweep.json", "sweep.json"),
+                "chat": ("chat/chat.json", "chat.json")}
 
 
 class ReportError(ValueError):
@@ -117,6 +119,10 @@ def eval_table(row: dict) -> str:
         lines.append("passes, episodes per hour: warm "
                      + ", ".join(f"{x:.0f}" for x in runs["batched_warm"])
                      + "; reference " + ", ".join(f"{x:.0f}" for x in runs["reference"]))
+    log = row.get("action_log")
+    if log:
+        lines.append(f"action logs: {1e6 * log['seconds'] / max(log['steps'], 1):.2f} us per "
+                     f"step logged, {100.0 * log['share_of_warm_pass']:.3f}% of a warm pass")
     return "\n".join(lines)
 
 
@@ -190,9 +196,43 @@ def sweep_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def chat_table(result: dict) -> str:
+    """The chat backend on a real model against the co-occurrence prior, same episodes."""
+    lines = ["| backend | requests in flight | episodes | episodes per hour | SR | SPL | "
+             "valid replies | latency median / p95 (s) | fallbacks |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        q = r["requests"]
+        if q is None:
+            served = "-", "-", "-"
+        else:
+            share = f"{q['valid_replies']} of {q['requests']}" + (
+                f" ({100.0 * q['valid_replies'] / q['requests']:.0f}%)" if q["requests"] else "")
+            lat = q["latency_s"]
+            served = (share, "-" if lat is None else f"{lat['median']:.1f} / {lat['p95']:.1f}",
+                      str(q["fallbacks"]))
+        sr = "-" if r["sr"] is None else f"{100.0 * r['sr']:.1f}"
+        spl = "-" if r["spl"] is None else f"{100.0 * r['spl']:.1f}"
+        lines.append(f"| {r['backend']} | {r['concurrency'] or '-'} | {r['episodes']} | "
+                     f"{r['episodes_per_hour']:.0f} | {sr} | {spl} | {served[0]} | {served[1]} | "
+                     f"{served[2]} |")
+    failures: dict[str, int] = {}
+    for r in result["rows"]:
+        for reason, n in ((r["requests"] or {}).get("failures") or {}).items():
+            failures[reason] = failures.get(reason, 0) + n
+    steps = f", at most {result['max_steps']} steps" if result.get("max_steps") else ""
+    lines += ["", f"Model: {result['model']}; {result['episodes']} episodes{steps}, batch "
+                  f"{result['batch_size']}, seed {result['seed']}, timeout "
+                  f"{result['timeout_s']:g} s. Chat runs' records "
+                  + ("agree" if result["chat_records_agree"] else "differ")
+                  + " across concurrency. Failed attempts: "
+                  + (", ".join(f"{k} {v}" for k, v in sorted(failures.items())) or "none") + "."]
+    return "\n".join(lines)
+
+
 TABLES = {"kernels": kernels_table, "sim": sim_table, "perception": perception_table,
           "eval": eval_table, "scale": scale_table, "scale-long": scale_table,
-          "sweep": sweep_table}
+          "sweep": sweep_table, "chat": chat_table}
 
 
 # --- results ----------------------------------------------------------------------------------

@@ -145,6 +145,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="episodes the sequential reference loop runs")
     b.add_argument("--repeats", type=int, default=1,
                    help="warm and reference passes, alternating; medians are reported")
+    bc = bench_sub.add_parser("chat", help="the chat backend against a real language model "
+                              "(make llm), side by side with the co-occurrence prior")
+    _run_args(bc)
+    bc.set_defaults(out=Path("bench-results/chat"))
+    bc.add_argument("--concurrency", default="1,8",
+                    help="comma-separated reasoning.chat.concurrency values, one chat run each")
+    bc.add_argument("--threads", type=int, default=None,
+                    help="the model server's decoding threads (default: every core)")
     rep = bench_sub.add_parser("report", help="the benchmarks' markdown tables from their JSON "
                                "results, printed or written between a file's bench markers")
     rep.add_argument("--results", type=Path, default=Path("bench-results"),
@@ -258,7 +266,7 @@ def _run(args: argparse.Namespace) -> int:
         _agent_process()
         return _replay(args)
     if args.command in ("eval", "ablate", "sweep") or (args.command == "bench"
-                                                      and args.target == "eval"):
+                                                      and args.target in ("eval", "chat")):
         _agent_process()
         cfg = _load_run_config(args)
         if args.command == "sweep":
@@ -282,6 +290,11 @@ def _run(args: argparse.Namespace) -> int:
 
             only = args.only.split(",") if args.only else None
             print(run_ablations(cfg, args.ablations, only, resume=args.resume))
+        elif args.target == "chat":
+            from eval.bench.chat import run as bench_chat
+
+            bench_chat(cfg, tuple(int(c) for c in args.concurrency.split(",")), args.out,
+                       args.threads)
         else:
             from eval.bench.eval import run as bench_eval
 
