@@ -636,10 +636,11 @@ class BatchAgent:
         """Plan the stages of the slots whose decisions came back; while every busy slot waits
         for one, wait for the first."""
         while True:
-            waiting = [b for b, s in enumerate(self.slots) if s is not None and s.pending]
+            busy = [b for b, s in enumerate(self.slots) if s is not None]
+            waiting = [b for b in busy if self.slots[b].pending is not None]
             if not waiting:
                 return
-            if len(waiting) == sum(s is not None for s in self.slots):
+            if len(waiting) == len(busy):  # no slot can step: wait for the first answer
                 concurrent.futures.wait([self.slots[b].pending[0] for b in waiting],
                                         return_when=concurrent.futures.FIRST_COMPLETED)
             decided = {}
@@ -655,7 +656,7 @@ class BatchAgent:
                     self._failed.append(self._fail(b, "reasoning", error))
             if decided:
                 self._plan_stages(decided)
-            if len(waiting) < sum(s is not None for s in self.slots) or decided:
+            if decided or len(waiting) < len(busy):  # else every answer so far failed
                 return
 
     def _plan_stages(self, decided: dict) -> None:
