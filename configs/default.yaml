@@ -112,3 +112,6 @@ run:
   checkpoint_every: 10       # finished episodes between checkpoints
   prefetch: true             # convert and sample the next house on a background thread
   videos: 0                  # after the run, replay this many episodes (failures first) as videos
+  ray: null                  # run on Ray: local:N, auto or a cluster's address (--ray)
+  ray_cpus_per_worker: null  # CPUs per Ray worker (null: the cores shared out; 1 on a cluster)
+  ray_ship_data: false       # send the scene files to every Ray worker (else only where missing)

@@ -125,8 +125,18 @@ CHAT = {"stamp": STAMP, "model": "SmolLM2-135M-Instruct.Q4_1.gguf (llama-cpp-pyt
                   "requests": None},
                  _chat_row(1, 60.0, 30, {"timeout after 60 s": 2, "invalid reply (bad mode)": 8}),
                  _chat_row(8, 120.0, 31, {"invalid reply (bad mode)": 8})]}
+RAY = {"stamp": STAMP, "episodes": 32, "scenes": "procedural", "batch_size": 8, "seed": 0,
+       "max_steps": 500, "repeats": 2, "records_agree": False,
+       "two_workers_over_one": 1.8, "one_worker_all_cores_over_local": 0.95,
+       "rows": [{"config": c, "ray": r, "cpus_per_worker": n, "episodes_per_hour": e,
+                 "start_s": s, "passes": [],
+                 "driver_cpu_ms_per_episode": None if r is None else 12.0}
+                for c, r, n, e, s in [("local", None, None, 1600.0, 20.0),
+                                      ("1 worker x 1 core", "local:1", 1, 1000.0, 30.0),
+                                      ("2 workers x 1 core", "local:2", 1, 1800.0, 25.5),
+                                      ("1 worker x 2 cores", "local:1", 2, 1520.0, 27.0)]]}
 RESULTS = {"kernels": KERNELS, "sim": SIM, "perception": PERCEPTION, "eval": EVAL,
-           "scale": SCALE, "scale-long": LONG, "sweep": SWEEP, "chat": CHAT}
+           "scale": SCALE, "scale-long": LONG, "sweep": SWEEP, "chat": CHAT, "ray": RAY}
 
 
 def _write_results(folder: Path, names=report.BENCHMARKS) -> Path:
@@ -184,6 +194,11 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
     assert "| chat | 8 | 8 | 120 | 50.0 | 20.0 | 31 of 40 (78%) | 1.5 / 4.3 | 5 |" in ch
     assert "records agree across concurrency" in ch
     assert "Failed attempts: invalid reply (bad mode) 16, timeout after 60 s 2." in ch
+    ray = rendered["ray"]
+    assert "| 2 workers x 1 core | 1800 | 25.5 | 12 |" in ray
+    assert "| local | 1600 | 20.0 | - |" in ray
+    assert "one: 1.80x; one worker of both cores over the local run: 0.95x" in ray
+    assert "median of 2 alternating pass(es); records DIFFER between runs." in ray
 
 
 def test_bench_sweep_alternates_the_runs_and_reports_medians_and_their_ratio(tmp_path,

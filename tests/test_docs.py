@@ -22,7 +22,8 @@ CHANGELOG = REPO / "CHANGELOG.md"
 # README.md: the sweep block builds the toy map that the embedding block then plans on.
 SEQUENTIAL = {"README.md"}
 NOT_RUN = "# not run:"
-BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat")
+BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat",
+              "ray")
 
 FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```[ \t]*$", re.S | re.M)
 

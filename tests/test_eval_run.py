@@ -303,11 +303,11 @@ def test_ctrl_c_checkpoints_and_leaves_a_resumable_folder(tmp_path):
 def test_ctrl_c_is_a_flag_the_run_checks_between_steps():
     # a KeyboardInterrupt raised inside a garbage-collection callback is dropped; the run's
     # handler only sets a flag, which the scheduler checks between steps
-    from eval.run.scheduler import _CtrlC
+    from eval.run.scheduler import CtrlC
 
     if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         pytest.skip("SIGINT is not Python's default here")
-    ctrl_c = _CtrlC()
+    ctrl_c = CtrlC()
     try:
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.05)

@@ -23,16 +23,18 @@ from eval.bench.stamp import describe
 
 __all__ = ["BENCHMARKS", "RESULT_FILES", "TABLES", "ReportError", "kernels_table", "sim_table",
            "perception_table", "eval_table", "scale_table", "memory_curve", "sweep_table",
-           "chat_table",
+           "chat_table", "ray_table",
            "result_path", "load", "render", "splice", "main"]
 
-BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat")
+BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat",
+              "ray")
 # where each one's JSON lies in the results folder (the first found); scale-long is a long
 # bench scale run (--out bench-results/scale-long), drawn as scale's table
 RESULT_FILES = {"scale": ("scale/scale.json", "scale.json"),
                 "scale-long": ("scale-long/scale.json",),
                 "sweep": ("sweep/sweep.json", "sweep.json"),
-                "chat": ("chat/chat.json", "chat.json")}
+                "chat": ("chat/chat.json", "chat.json"),
+                "ray": ("ray/ray.json", "ray.json")}
 
 
 class ReportError(ValueError):
@@ -230,9 +232,27 @@ def chat_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def ray_table(result: dict) -> str:
+    """Episodes per hour in this process and on a local Ray cluster, same episodes."""
+    lines = ["| run | episodes per hour (first record to last) | start-up to the first record "
+             "(s) | driver CPU per episode (ms) |", "|---|---|---|---|"]
+    for r in result["rows"]:
+        cpu = r.get("driver_cpu_ms_per_episode")
+        lines.append(f"| {r['config']} | {r['episodes_per_hour']:.0f} | {r['start_s']:.1f} | "
+                     f"{'-' if cpu is None else f'{cpu:.0f}'} |")
+    lines += ["", f"Two workers of one core over one: {result['two_workers_over_one']:.2f}x; one "
+                  f"worker of both cores over the local run: "
+                  f"{result['one_worker_all_cores_over_local']:.2f}x. {result['episodes']} "
+                  f"episodes ({result['scenes']}, at most {result['max_steps']} steps), batch "
+                  f"{result['batch_size']}, seed {result['seed']}, median of "
+                  f"{result['repeats']} alternating pass(es); records "
+                  + ("equal in every run." if result["records_agree"] else "DIFFER between runs.")]
+    return "\n".join(lines)
+
+
 TABLES = {"kernels": kernels_table, "sim": sim_table, "perception": perception_table,
           "eval": eval_table, "scale": scale_table, "scale-long": scale_table,
-          "sweep": sweep_table, "chat": chat_table}
+          "sweep": sweep_table, "chat": chat_table, "ray": ray_table}
 
 
 # --- results ----------------------------------------------------------------------------------

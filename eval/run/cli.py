@@ -41,8 +41,24 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="the run's seed (episodes and noise)")
     p.add_argument("--batch-size", type=int, help="episode slots simulated at once")
     p.add_argument("--out", type=Path, help="output folder")
+    p.add_argument("--ray", metavar="CLUSTER",
+                   help="run on Ray: local:N (N workers on this machine), auto (the cluster "
+                        "RAY_ADDRESS or `ray start` names) or a cluster's address")
+    p.add_argument("--ray-cpus-per-worker", type=int, metavar="N",
+                   help="CPUs of each Ray worker (default: the cores shared out on local:N, "
+                        "one on a cluster)")
     p.add_argument("overrides", nargs="*", metavar="key=value",
                    help="config overrides, e.g. planner.replan_radius=2.5 agent.llm_rating=false")
+
+
+def _run_flags(args: argparse.Namespace) -> list[str]:
+    """The run keys given as flags, as ``run.key=value`` overrides."""
+    flags = {"scenes": args.scenes, "episodes": args.episodes, "seed": args.seed,
+             "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db,
+             "episodes_file": getattr(args, "episodes_file", None),
+             "ray": getattr(args, "ray", None),
+             "ray_cpus_per_worker": getattr(args, "ray_cpus_per_worker", None)}
+    return [f"run.{k}={v}" for k, v in flags.items() if v is not None]
 
 
 def _load_run_config(args: argparse.Namespace):
@@ -51,11 +67,7 @@ def _load_run_config(args: argparse.Namespace):
 
     if getattr(args, "episodes_file", None) is not None and args.episodes is not None:
         raise ValueError("give --episodes or --episodes-file, not both")
-    flags = {"scenes": args.scenes, "episodes": args.episodes, "seed": args.seed,
-             "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db,
-             "episodes_file": getattr(args, "episodes_file", None)}
-    overrides = [f"run.{k}={v}" for k, v in flags.items() if v is not None]
-    cfg = load_config(args.config, overrides + list(args.overrides))
+    cfg = load_config(args.config, _run_flags(args) + list(args.overrides))
     if cfg.run.scenes.split(":")[0] != "procedural" and cfg.run.asset_db is None \
             and DEFAULT_ASSET_DB.exists():
         from eval.run.config import apply_overrides
@@ -153,6 +165,12 @@ def _parser() -> argparse.ArgumentParser:
                     help="comma-separated reasoning.chat.concurrency values, one chat run each")
     bc.add_argument("--threads", type=int, default=None,
                     help="the model server's decoding threads (default: every core)")
+    br = bench_sub.add_parser("ray", help="episodes per hour on a local Ray cluster (one and two "
+                              "workers) against a run in this process, same episodes")
+    _run_args(br)
+    br.set_defaults(out=Path("bench-results/ray"), episodes=32)
+    br.add_argument("--repeats", type=int, default=1,
+                    help="passes over the four runs, alternating their order; medians reported")
     rep = bench_sub.add_parser("report", help="the benchmarks' markdown tables from their JSON "
                                "results, printed or written between a file's bench markers")
     rep.add_argument("--results", type=Path, default=Path("bench-results"),
@@ -212,14 +230,19 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(loose or extra)}")
     if extra:
         args.overrides = list(args.overrides) + extra
+    from eval.run.ray_executor import RayError, WorkersLost
     from eval.run.scheduler import ResumeError
 
     try:
         return _run(args)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError, ResumeError) as err:
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError, ResumeError,
+            RayError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"mvpnav: error: {message}", file=sys.stderr)
         return 2
+    except WorkersLost as err:
+        print(f"mvpnav: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("mvpnav: interrupted; the finished episodes are saved, continue with --resume",
               file=sys.stderr)
@@ -238,7 +261,7 @@ def compilation_cache_dir() -> Path | None:
     return Path(base) / "mvpnav-jax" / "xla"
 
 
-def _enable_compilation_cache() -> None:
+def enable_compilation_cache() -> None:
     """JAX's persistent compilation cache: a run compiles a few dozen kernels (a stage solver
     per crop shape, the step, the renderer), 20 s of a 24-episode run on this CPU; the next run
     loads them."""
@@ -258,7 +281,7 @@ def _agent_process() -> None:
         configure_host_devices()
     except RuntimeError:  # called in a process that already uses JAX: its devices stay
         pass
-    _enable_compilation_cache()
+    enable_compilation_cache()
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -266,7 +289,7 @@ def _run(args: argparse.Namespace) -> int:
         _agent_process()
         return _replay(args)
     if args.command in ("eval", "ablate", "sweep") or (args.command == "bench"
-                                                      and args.target in ("eval", "chat")):
+                                                      and args.target in ("eval", "chat", "ray")):
         _agent_process()
         cfg = _load_run_config(args)
         if args.command == "sweep":
@@ -274,11 +297,8 @@ def _run(args: argparse.Namespace) -> int:
             from eval.run.sweep_spec import load_spec
 
             spec = load_spec(args.spec, cfg)  # a bad SPEC stops here, before anything runs
-            flags = {"scenes": args.scenes, "episodes": args.episodes, "seed": args.seed,
-                     "batch_size": args.batch_size, "out": args.out, "asset_db": args.asset_db,
-                     "episodes_file": args.episodes_file}
-            base = [f"run.{k}={v}" for k, v in flags.items() if v is not None]
-            run_sweep(cfg, spec, resume=args.resume, base_overrides=base + list(args.overrides),
+            run_sweep(cfg, spec, resume=args.resume,
+                      base_overrides=_run_flags(args) + list(args.overrides),
                       config_file=args.config)
         elif args.command == "eval":
             from eval.run.evaluate import print_results, run_eval
@@ -290,6 +310,10 @@ def _run(args: argparse.Namespace) -> int:
 
             only = args.only.split(",") if args.only else None
             print(run_ablations(cfg, args.ablations, only, resume=args.resume))
+        elif args.target == "ray":
+            from eval.bench.ray_cluster import run as bench_ray
+
+            bench_ray(cfg, args.repeats, args.out)
         elif args.target == "chat":
             from eval.bench.chat import run as bench_chat
 

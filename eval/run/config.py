@@ -229,6 +229,14 @@ class RunConfig:
         the current episodes run.
       videos: after the run, replay this many episodes (failures first) as videos in
         ``out/videos/``, linked from the report (``mvpnav replay``); 0: none.
+      ray: run on Ray (``eval.run.ray_executor``): ``local:N`` (a cluster of N workers on this
+        machine), ``auto`` (the cluster ``RAY_ADDRESS`` or ``ray start`` names) or an address;
+        None: in this process.
+      ray_cpus_per_worker: CPUs of each Ray worker (None: the cores shared out on ``local:N``,
+        one on a cluster).
+      ray_ship_data: send ``scenes`` and ``asset_db`` to every Ray worker through the object
+        store (``eval.run.ray_data``); without it they are sent only to the nodes that lack
+        them.
     """
 
     scenes: str = "procedural"
@@ -242,11 +250,32 @@ class RunConfig:
     checkpoint_every: int = 10
     prefetch: bool = True
     videos: int = 0
+    ray: str | None = None
+    ray_cpus_per_worker: int | None = None
+    ray_ship_data: bool = False
 
 
 # run keys that change how a run is carried out or where it is written, not its records
 # (left out of a run's fingerprint, so a resume may change them)
-RUN_KEYS_BESIDE_RESULTS = ("out", "batch_size", "checkpoint_every", "prefetch", "videos")
+RUN_KEYS_BESIDE_RESULTS = ("out", "batch_size", "checkpoint_every", "prefetch", "videos", "ray",
+                           "ray_cpus_per_worker", "ray_ship_data")
+
+
+def parse_ray(value: str) -> tuple[str, int | None]:
+    """``("local", N)`` for ``local:N``, ``("auto", None)``, or ``(address, None)``.
+
+    Raises:
+      ValueError: none of these, with what is accepted.
+    """
+    if value.startswith("local:"):
+        n = value[len("local:"):]
+        if n.isdigit() and int(n) >= 1:
+            return "local", int(n)
+    elif value == "auto" or re.fullmatch(r"(ray://)?[A-Za-z0-9_.\-\[\]:]+:\d+", value):
+        return value, None
+    raise ValueError(f"{value!r} is not a Ray cluster: give local:N (N >= 1 workers on this "
+                     "machine), auto (the cluster RAY_ADDRESS or `ray start` names) or an "
+                     "address (HOST:PORT, ray://HOST:PORT)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -492,6 +521,13 @@ def _validate(cfg: EvalConfig) -> EvalConfig:
     _check(r.chat.response_format in CHAT_FORMATS, "reasoning.chat.response_format",
            r.chat.response_format, f"one of {', '.join(CHAT_FORMATS)}")
     _check(bool(cfg.run.out), "run.out", cfg.run.out, "a non-empty path")
+    if cfg.run.ray is not None:
+        try:
+            parse_ray(cfg.run.ray)
+        except ValueError as e:
+            raise ConfigError(f"run.ray: {e}") from None
+    _check(cfg.run.ray_cpus_per_worker is None or cfg.run.ray_cpus_per_worker >= 1,
+           "run.ray_cpus_per_worker", cfg.run.ray_cpus_per_worker, "at least 1, or null")
     return cfg
 
 

@@ -49,18 +49,24 @@ def episode_error_record(episode_id: str, scene_id: str, category: str | None, e
 @dataclasses.dataclass(frozen=True)
 class HousePlan:
     """One house's share of a run: its catalog index and name, and either the number of
-    episodes to sample (``count``) or the episodes of a file (``episodes``)."""
+    episodes to sample (``count``) or the episodes of a file (``episodes``); ``only``, when
+    given, keeps the episodes with these ids (a share of the house's episodes handed to one
+    Ray worker: the house still samples all ``count``, so each episode is the one a whole-house
+    plan runs)."""
 
     index: int
     name: str
     count: int = 0
     episodes: tuple[Episode, ...] | None = None
+    only: frozenset[str] | None = None
 
     @property
     def episode_ids(self) -> list[str]:
         if self.episodes is not None:
-            return [e.episode_id for e in self.episodes]
-        return [str(k) for k in range(self.count)]
+            ids = [e.episode_id for e in self.episodes]
+        else:
+            ids = [str(k) for k in range(self.count)]
+        return ids if self.only is None else [e for e in ids if e in self.only]
 
 
 def plan_sampled(names: Sequence[str], episodes: int) -> list[HousePlan]:
@@ -131,7 +137,18 @@ class EpisodeFeed:
         self._held: int | None = None  # the pool slot of the house being handed out
         self._release: int | None = None
         self._pending: dict[int, Future] = {}  # catalog index: (scene, episodes, error)
+        self._last: tuple[int, tuple] | None = None  # the last house opened, prepared
         self._executor = ThreadPoolExecutor(1, "mvpnav-prefetch") if prefetch else None
+
+    def add(self, plans: Sequence[HousePlan], done: set[str] = frozenset(),
+            recorded: set[str] = frozenset()) -> None:
+        """More work after the plans given at the start (a Ray worker's feed, topped up by the
+        driver): ``plans`` go after the others, ``done`` and ``recorded`` as in the
+        constructor."""
+        self.plans += plans
+        self.keys += ordered_keys(plans)
+        self.done |= set(done)
+        self.recorded |= set(recorded)
 
     @property
     def exhausted(self) -> bool:
@@ -165,13 +182,22 @@ class EpisodeFeed:
         if not self._has_work(plan):
             return
         pending = self._pending.pop(plan.index, None)
-        scene, episodes, error = pending.result() if pending else self._prepare(plan)
+        if pending is not None:
+            prepared = pending.result()
+        elif self._last is not None and self._last[0] == plan.index:  # a share of the same house
+            prepared = self._last[1]
+        else:
+            prepared = self._prepare(plan)
+        self._last = (plan.index, prepared)
+        scene, episodes, error = prepared
         self._prefetch_after(k)
         if error is not None:
             self._scene_error(plan.name, error)
             return
         house = self.pool.acquire(plan.name, lambda: scene)
         scene = self.pool.scene(house)
+        if plan.only is not None:
+            episodes = [ep for ep in episodes if ep.episode_id in plan.only]
         if plan.episodes is not None:
             episodes = [ep for ep in episodes if self._navigable_start(scene, ep)]
         jobs = [EpisodeJob(f"{plan.name}/{ep.episode_id}", ep, scene,
@@ -216,7 +242,8 @@ class EpisodeFeed:
         k += 1
         while k < len(self.plans) and not self._has_work(self.plans[k]):
             k += 1
-        if k < len(self.plans) and self.plans[k].index not in self._pending:
+        if k < len(self.plans) and self.plans[k].index not in self._pending \
+                and self.plans[k].index != self.plans[k - 1].index:
             self._pending[self.plans[k].index] = self._executor.submit(self._prepare,
                                                                        self.plans[k])
 

@@ -21,7 +21,8 @@ import numpy as np
 from eval.agent import AgentSettings, BatchAgent
 from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, backend_specs, config_to_dict,
                              planner_params, protocol_of)
-from eval.run.episode_feed import EpisodeFeed, HousePlan, plan_from_file, plan_sampled
+from eval.run.episode_feed import (EpisodeFeed, HousePlan, ordered_keys, plan_from_file,
+                                   plan_sampled)
 from eval.world.episodes import goal_set
 from eval.world.habitat_io import read_episodes
 from eval.run.progress import Progress
@@ -30,7 +31,12 @@ from eval.run.report import (plot_per_category, plot_trajectories, plot_value_la
 from eval.world.scene_catalog import SceneCatalog, open_catalog
 from eval.run.scheduler import RunFiles, Scheduler
 
-__all__ = ["settings_from_config", "make_reasoner_from_config", "plan_run", "run_eval"]
+__all__ = ["settings_from_config", "make_reasoner_from_config", "plan_run", "run_eval",
+           "agent_stats"]
+
+
+MAP_NOTE = ("each episode's map spans its scene's raster grid (the house's bounding box, not its "
+            "contents)")
 
 
 def settings_from_config(cfg: EvalConfig) -> AgentSettings:
@@ -98,8 +104,6 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
       eval.run.scheduler.ResumeError: ``resume`` on a folder of another run.
       FileExistsError: the folder holds results and ``resume`` is off.
     """
-    from perception.backends import make_backends
-
     out = Path(cfg.run.out)
     if not resume and (out / "episodes.jsonl").exists():
         raise FileExistsError(f"{out} already holds a run (episodes.jsonl); pass --resume to "
@@ -107,29 +111,30 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
     run = cfg.run
     started = time.perf_counter()
     catalog, plans, errors = plan_run(cfg)
-    geometry, segmentation = make_backends(backend_specs(cfg))
-    reasoner = make_reasoner_from_config(cfg)
-    settings = settings_from_config(cfg)
-    agent = BatchAgent(settings, geometry, segmentation, reasoner, run.batch_size)
-    feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg),
-                       prefetch=run.prefetch)
-    keys = feed.keys + [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
+    keys = ordered_keys(plans) + [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
     files = RunFiles(out, _fingerprint(cfg, keys))
-    sample = feed.keys[:cfg.agent.trajectory_samples]
-    scheduler = Scheduler(agent, feed, files, checkpoint_every=run.checkpoint_every,
-                          sample=sample, keys=keys)
+    sample = keys[:cfg.agent.trajectory_samples]
+    if run.ray is None:
+        scheduler, agent_of = _local_scheduler(cfg, catalog, plans, files, keys, sample)
+    else:
+        from eval.run.ray_executor import RayScheduler, WorkerRecipe, ray_pool
+
+        pool = ray_pool(run)
+        scheduler = RayScheduler(pool, WorkerRecipe(cfg), plans, files, keys=keys,
+                                 checkpoint_every=run.checkpoint_every, sample=sample)
     kept = scheduler.restore() if resume else []
     have = {(r["scene_id"], r["episode_id"]) for r in kept}
     for e in errors:
         if (e["scene_id"], e["episode_id"]) not in have:
             files.append(e)
-    bar = Progress(len(feed.keys), stream=stream, already_done=int(scheduler.finished.sum()),
-                   disable=not progress)
-    first = []
+    bar = Progress(len(keys) - len(errors), stream=stream,
+                   already_done=int(scheduler.finished.sum()), disable=not progress)
+    first, last = [], [None]
 
     def on_record(record):
+        last[0] = time.perf_counter() - started
         if not first:
-            first.append(time.perf_counter() - started)
+            first.append(last[0])
         bar.add(record)
 
     scheduler.on_record = on_record
@@ -139,33 +144,77 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
         bar.close()
         files.close()
     wall = time.perf_counter() - started
-    notes = {"geometry": geometry.description, "segmentation": segmentation.description,
-             "reasoning": getattr(reasoner, "description", reasoner.name),
-             "map": "each episode's map spans its scene's raster grid (the house's bounding box, "
-                    "not its contents)"}
+    if run.ray is None:
+        notes, stats = agent_of()
+        executor = {"kind": "local"}
+    else:
+        notes, stats = scheduler.notes, scheduler.stats
+        executor = {**pool.describe(), "driver_cpu_s": scheduler.driver_cpu_s}
+    notes = {**notes, "map": MAP_NOTE}
     summary = summarize(files.read_records(), protocol_of(cfg).as_dict(), config_to_dict(cfg),
                         notes)
     ran = int(scheduler.finished.sum()) - len(kept)
     summary["run"] = {
         "wall_s": wall, "episodes_run": ran, "episodes_kept": len(kept),
         "episodes_per_hour": 3600.0 * ran / wall if wall > 0 else None,
-        "first_record_s": first[0] if first else None,
+        "first_record_s": first[0] if first else None, "last_record_s": last[0],
         "first_step_unix": scheduler.first_step,
-        "houses": len(catalog), "houses_loaded": agent.pool.loads,
-        "scene_cache": {"hits": catalog.cache_hits, "misses": catalog.cache_misses},
-        "pool": {"slots": agent.pool.capacity, "shapes": [list(x) for x in agent.pool.shapes]},
-        "compilations": {"step per pool shape": dict(agent.traces),
-                         "stage solver crop shapes": sorted("x".join(map(str, k))
-                                                            for k in agent.planner._stages)},
+        "houses": len(catalog), "executor": executor,
         # a backend that calls a model counts its requests (this process's, not a resumed
         # run's earlier ones)
-        "reasoning": reasoner.stats() if hasattr(reasoner, "stats") else None,
+        **{k: v for k, v in (stats or {}).items() if k != "reasoning"},
+        "reasoning": _without_samples((stats or {}).get("reasoning")),
     }
     write_summary(out, summary)
     records = files.read_records()
     write_report(out, summary, _plots(files, summary, catalog, sample, cfg),
                  _videos(out, records, run.videos), records)
     return summary
+
+
+def _local_scheduler(cfg: EvalConfig, catalog, plans, files: RunFiles, keys, sample):
+    """The scheduler of a run in this process, and a function giving, after the run, the
+    notes on its backends and its agent's figures (``agent_stats``)."""
+    from perception.backends import make_backends
+
+    run = cfg.run
+    geometry, segmentation = make_backends(backend_specs(cfg))
+    reasoner = make_reasoner_from_config(cfg)
+    agent = BatchAgent(settings_from_config(cfg), geometry, segmentation, reasoner,
+                       run.batch_size)
+    feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg),
+                       prefetch=run.prefetch)
+    scheduler = Scheduler(agent, feed, files, checkpoint_every=run.checkpoint_every,
+                          sample=sample, keys=keys)
+
+    def after():
+        notes = {"geometry": geometry.description, "segmentation": segmentation.description,
+                 "reasoning": getattr(reasoner, "description", reasoner.name)}
+        return notes, agent_stats(agent, catalog, reasoner)
+
+    return scheduler, after
+
+
+def agent_stats(agent, catalog, reasoner) -> dict:
+    """The summary's figures of one agent: houses loaded, scene cache, pool, compilations,
+    reasoning requests (``stats()`` of a backend that calls a model, with its ``latencies``)."""
+    reasoning = reasoner.stats() if hasattr(reasoner, "stats") else None
+    if reasoning is not None and hasattr(reasoner, "latencies"):
+        reasoning = {**reasoning, "latencies": reasoner.latencies()}
+    return {
+        "houses_loaded": agent.pool.loads,
+        "scene_cache": {"hits": catalog.cache_hits, "misses": catalog.cache_misses},
+        "pool": {"slots": agent.pool.capacity, "shapes": [list(x) for x in agent.pool.shapes]},
+        "compilations": {"step per pool shape": dict(agent.traces),
+                         "stage solver crop shapes": sorted("x".join(map(str, k))
+                                                            for k in agent.planner._stages)},
+        "reasoning": reasoning}
+
+
+def _without_samples(reasoning: dict | None) -> dict | None:
+    """The reasoning figures less the raw latencies (kept to pool several workers')."""
+    return None if reasoning is None else {k: v for k, v in reasoning.items()
+                                           if k != "latencies"}
 
 
 def _videos(out: Path, records: list[dict], k: int) -> dict[str, str]:

@@ -33,7 +33,8 @@ import numpy as np
 
 from eval.agent import BatchAgent, EpisodeOutcome
 
-__all__ = ["episode_seed", "job_key", "record_key", "RunFiles", "Scheduler", "ResumeError"]
+__all__ = ["episode_seed", "job_key", "record_key", "RunFiles", "RecordBook", "Scheduler",
+           "ResumeError", "sample_arrays", "tagged", "CtrlC"]
 
 
 class ResumeError(RuntimeError):
@@ -112,12 +113,13 @@ class RunFiles:
     def save_sample(self, outcome: EpisodeOutcome, key: str | None = None) -> None:
         """The episode's path (and value layers, when kept) for the report's figures, under
         ``key`` (default the job's ``job_key``)."""
+        self.save_sample_arrays(job_key(outcome.job) if key is None else key,
+                                sample_arrays(outcome))
+
+    def save_sample_arrays(self, key: str, arrays: dict[str, np.ndarray]) -> None:
+        """A sample's arrays (``sample_arrays``) under ``key``."""
         self.samples.mkdir(exist_ok=True)
-        arrays = {"trajectory": outcome.trajectory}
-        for k, v in (outcome.snapshot or {}).items():
-            arrays[f"snapshot_{k}"] = np.asarray(v)
-        np.savez_compressed(self.sample_path(job_key(outcome.job) if key is None else key),
-                            **arrays)
+        np.savez_compressed(self.sample_path(key), **arrays)
 
     def sample_path(self, key: str) -> Path:
         """Where the sample of episode ``key`` goes."""
@@ -169,6 +171,14 @@ class RunFiles:
             self._manager.close()
 
 
+def sample_arrays(outcome: EpisodeOutcome) -> dict[str, np.ndarray]:
+    """What a sample keeps of an episode: its ``trajectory`` and its ``snapshot_*`` layers."""
+    arrays = {"trajectory": np.asarray(outcome.trajectory)}
+    for k, v in (outcome.snapshot or {}).items():
+        arrays[f"snapshot_{k}"] = np.asarray(v)
+    return arrays
+
+
 def _plain(value):
     """JSON for numpy scalars."""
     if isinstance(value, np.generic):
@@ -176,37 +186,33 @@ def _plain(value):
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-class Scheduler:
-    """Runs the jobs of ``feed`` on ``agent``'s slots, writing to ``files``.
+class RecordBook:
+    """What a scheduler keeps of a run's records: which of the run's jobs are finished, how
+    many records are written, the checkpoints. The local ``Scheduler`` and the Ray driver
+    (``eval.run.ray_executor``) write through it, the one writer of the folder.
 
     Args:
-      agent: the batched agent.
-      feed: the run's jobs, house by house (``eval.run.episode_feed.EpisodeFeed``): ``keys`` lists
-        every planned episode, ``next()`` hands out the next job (None when none is left),
-        ``take_errors()`` the error records it found, ``done`` the keys it skips, ``recorded``
-        the scenes (``_scene_key``) whose scene-level error is on disk.
       files: the run's folder.
+      keys: every job key of the run.
       checkpoint_every: finished episodes between checkpoints.
       sample: keys of the episodes whose path (and first value map) are kept for the report.
       on_record: called with each new record (the progress bar).
-      keys: every job key of the run, when the folder holds more than this feed's (a sweep runs
-        its groups one after another, each on its own agent and feed, into one folder); default
-        ``feed.keys``.
+      done, recorded: the sets a restore fills with the finished job keys and the scenes
+        (``_scene_key``) whose scene-level error is on disk: the feed's, so that it skips them.
     """
 
-    def __init__(self, agent: BatchAgent, feed, files: RunFiles, *,
-                 checkpoint_every: int = 10, sample: Sequence[str] = (),
-                 on_record: Callable[[dict], None] | None = None,
-                 keys: Sequence[str] | None = None):
-        self.agent, self.feed, self.files = agent, feed, files
+    def __init__(self, files: RunFiles, keys: Sequence[str], *, checkpoint_every: int = 10,
+                 sample: Sequence[str] = (), on_record: Callable[[dict], None] | None = None,
+                 done: set[str], recorded: set[str]):
+        self.files = files
         self.checkpoint_every = checkpoint_every
         self.sample = set(sample)
         self.on_record = on_record or (lambda record: None)
-        keys = list(feed.keys if keys is None else keys)
         self._index = {key: k for k, key in enumerate(keys)}
-        self.finished = np.zeros(len(keys), bool)
+        self.finished = np.zeros(len(self._index), bool)
         self.written = 0
         self.first_step: float | None = None  # time.time() when the first step returned
+        self._done, self._recorded = done, recorded
 
     def restore(self) -> list[dict]:
         """Pick up the folder's finished episodes (for ``--resume``); returns their records.
@@ -216,7 +222,7 @@ class Scheduler:
         kept = []
         for r in records:
             if r["episode_id"] == "-":  # a house that yielded no episode
-                self.feed.recorded.add(_scene_key(r))
+                self._recorded.add(_scene_key(r))
                 kept.append(r)
                 continue
             k = self._index.get(record_key(r))
@@ -232,14 +238,58 @@ class Scheduler:
             if missing.any():
                 raise ResumeError(f"{self.files.records_path} lacks {int(missing.sum())} "
                                   "episodes its checkpoint has finished")
-        self.feed.done |= {key for key, k in self._index.items() if self.finished[k]}
+        self._done.update(key for key, k in self._index.items() if self.finished[k])
         self.written = len(kept)
         return kept
+
+    def is_finished(self, key: str) -> bool:
+        k = self._index.get(key)
+        return k is not None and bool(self.finished[k])
+
+    def checkpoint(self) -> None:
+        self.files.save_state(self.finished, self.written)
+
+    def _write_all(self, records: list[dict]) -> None:
+        for record in records:
+            self.files.append(record)
+            k = self._index.get(record_key(record))
+            if k is not None:
+                self.finished[k] = True
+            self.written += 1
+            self.on_record(record)
+            if self.written % self.checkpoint_every == 0:
+                self.checkpoint()
+
+
+class Scheduler(RecordBook):
+    """Runs the jobs of ``feed`` on ``agent``'s slots, writing to ``files``.
+
+    Args:
+      agent: the batched agent.
+      feed: the run's jobs, house by house (``eval.run.episode_feed.EpisodeFeed``): ``keys`` lists
+        every planned episode, ``next()`` hands out the next job (None when none is left),
+        ``take_errors()`` the error records it found, ``done`` the keys it skips, ``recorded``
+        the scenes (``_scene_key``) whose scene-level error is on disk.
+      files: the run's folder.
+      keys: every job key of the run, when the folder holds more than this feed's (a sweep runs
+        its groups one after another, each on its own agent and feed, into one folder); default
+        ``feed.keys``.
+      checkpoint_every, sample, on_record: as ``RecordBook``'s.
+    """
+
+    def __init__(self, agent: BatchAgent, feed, files: RunFiles, *,
+                 checkpoint_every: int = 10, sample: Sequence[str] = (),
+                 on_record: Callable[[dict], None] | None = None,
+                 keys: Sequence[str] | None = None):
+        super().__init__(files, list(feed.keys if keys is None else keys),
+                         checkpoint_every=checkpoint_every, sample=sample, on_record=on_record,
+                         done=feed.done, recorded=feed.recorded)
+        self.agent, self.feed = agent, feed
 
     def run(self) -> None:
         """Run every unfinished job. Ctrl-C checkpoints and re-raises, leaving a resumable
         folder."""
-        interrupted = _CtrlC()
+        interrupted = CtrlC()
         try:
             while True:
                 interrupted.check()
@@ -257,34 +307,23 @@ class Scheduler:
                 for outcome in outcomes:
                     if job_key(outcome.job) in self.sample and outcome.record["error"] is None:
                         self.files.save_sample(outcome)
-                self._write_all([_tagged(o) for o in outcomes])
+                self._write_all([tagged(o) for o in outcomes])
         except KeyboardInterrupt:
-            self.files.save_state(self.finished, self.written)
+            self.checkpoint()
             raise
         finally:
             interrupted.restore()
             self.feed.close()
-        self.files.save_state(self.finished, self.written)
-
-    def _write_all(self, records: list[dict]) -> None:
-        for record in records:
-            self.files.append(record)
-            k = self._index.get(record_key(record))
-            if k is not None:
-                self.finished[k] = True
-            self.written += 1
-            self.on_record(record)
-            if self.written % self.checkpoint_every == 0:
-                self.files.save_state(self.finished, self.written)
+        self.checkpoint()
 
 
-def _tagged(outcome: EpisodeOutcome) -> dict:
+def tagged(outcome: EpisodeOutcome) -> dict:
     """The outcome's record, with its job's sweep point (``"point"``, first) if it has one."""
     point = getattr(outcome.job, "point", None)
     return outcome.record if point is None else {"point": point, **outcome.record}
 
 
-class _CtrlC:
+class CtrlC:
     """Ctrl-C (SIGINT) as a flag the run checks between steps: a KeyboardInterrupt raised
     inside a garbage-collection callback (JAX registers one) is printed and dropped, and the run
     would go on; a second Ctrl-C raises at once. Left alone where SIGINT is ignored (a background

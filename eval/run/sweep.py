@@ -37,6 +37,7 @@ from eval.agent import BatchAgent, EpisodeJob
 from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, config_to_dict, planner_params,
                              protocol_of)
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
+from eval.run.evaluate import MAP_NOTE
 from eval.run.progress import Progress
 from eval.run.report import METRICS, _figure, _md_table, _save, summarize, write_summary
 from eval.run.scheduler import ResumeError, RunFiles, Scheduler, _scene_key, record_key
@@ -98,6 +99,18 @@ class PointFeed:
                             if all(f"{n}/{k}" in self.done for n in self.names)}
         self.inner.recorded |= {p.name for p in self.inner.plans
                                 if all(f"{n}/{p.name}" in self.recorded for n in self.names)}
+
+    def add(self, plans, done: set[str] = frozenset(), recorded: set[str] = frozenset()) -> None:
+        """More houses (a Ray worker's feed): ``done`` "point/scene/episode" keys and
+        ``recorded`` "point/scene" keys as after a restore; the inner feed skips an episode (a
+        house) every point has finished."""
+        self.done |= set(done)
+        self.recorded |= set(recorded)
+        inner_done = {f"{p.name}/{e}" for p in plans for e in p.episode_ids
+                      if all(f"{n}/{p.name}/{e}" in self.done for n in self.names)}
+        inner_recorded = {p.name for p in plans
+                          if all(f"{n}/{p.name}" in self.recorded for n in self.names)}
+        self.inner.add(plans, inner_done, inner_recorded)
 
     def next(self) -> SweepJob | None:
         self._sync()
@@ -190,6 +203,7 @@ class GroupRunner:
         self.runs: dict[int, dict] = {}
         self._setups: dict[str, dict] = {}
         self._agent_of: tuple[str, BatchAgent] | None = None
+        self.executor = None  # the Ray pool, on Ray
 
     def _setup(self, cfg: EvalConfig) -> dict:
         """The backends and reasoner of ``cfg``'s agent (built once per ``agent_key``):
@@ -205,8 +219,7 @@ class GroupRunner:
             reasoner = make_reasoner_from_config(cfg)
             notes = {"geometry": geometry.description, "segmentation": segmentation.description,
                      "reasoning": getattr(reasoner, "description", reasoner.name),
-                     "map": "each episode's map spans its scene's raster grid (the house's "
-                            "bounding box, not its contents)"}
+                     "map": MAP_NOTE}
             self._setups[key] = {"backends": (geometry, segmentation, reasoner), "notes": notes}
         return self._setups[key]
 
@@ -238,31 +251,47 @@ class GroupRunner:
     def run(self, group: SweepGroup, label: str | None = None) -> None:
         """Run ``group``'s unfinished jobs (``label``, when given, heads a line in the log)."""
         run = self.cfg.run
-        self.notes[group.index] = self._setup(group.config)["notes"]
+        if run.ray is None or self.done(group):  # on Ray the workers build the backends
+            self.notes[group.index] = self._setup(group.config)["notes"]
         if self.done(group):
             self.runs[group.index] = {"wall_s": 0.0, "episodes_run": 0}
             return
         started = time.perf_counter()
-        agent = self._agent(group.config)
         names = {p.name for p in group.points}
-        inner = EpisodeFeed(self.catalog, self.plans, agent.pool, run.seed, protocol_of(self.cfg),
-                            prefetch=run.prefetch)
-        feed = PointFeed(inner, [(p.name, planner_params(p.config)) for p in group.points],
-                         self.errors)
-        scheduler = Scheduler(agent, feed, self.files, checkpoint_every=run.checkpoint_every,
-                              keys=self.keys)
+        points = [(p.name, planner_params(p.config)) for p in group.points]
+        if run.ray is None:
+            agent = self._agent(group.config)
+            inner = EpisodeFeed(self.catalog, self.plans, agent.pool, run.seed,
+                                protocol_of(self.cfg), prefetch=run.prefetch)
+            feed = PointFeed(inner, points, self.errors)
+            scheduler = Scheduler(agent, feed, self.files, checkpoint_every=run.checkpoint_every,
+                                  keys=self.keys)
+            done = feed.done
+        else:
+            from eval.run.ray_executor import RayScheduler, WorkerRecipe, ray_pool
+
+            self.executor = ray_pool(run)
+            scheduler = RayScheduler(
+                self.executor, WorkerRecipe(group.config, tuple(points)), self.plans, self.files,
+                keys=self.keys, points=[n for n, _ in points],
+                plan_errors=[{"point": n, **e} for e in self.errors for n, _ in points],
+                checkpoint_every=run.checkpoint_every)
+            done = scheduler.done
         scheduler.restore()  # what a resumed folder, or an earlier group, has finished
         if label:
             print(f"{label}: {len(group.points)} point(s) x {len(self.episodes)} episodes",
                   file=self.log)
         self.log.flush()
-        bar = Progress(len(feed.keys), stream=self.stream,
-                       already_done=len(set(feed.keys) & feed.done), disable=not self.progress)
+        group_keys = [f"{n}/{key}" for key in self.episodes for n, _ in points]
+        bar = Progress(len(group_keys), stream=self.stream,
+                       already_done=len(set(group_keys) & done), disable=not self.progress)
         scheduler.on_record = bar.add
         try:
             scheduler.run()
         finally:
             bar.close()
+        if run.ray is not None:
+            self.notes[group.index] = {**scheduler.notes, "map": MAP_NOTE}
         now = self.files.read_records()
         ran = sum(1 for r in now if r.get("point") in names and r["episode_id"] != "-"
                   and record_key(r) not in self.finished)
@@ -278,7 +307,9 @@ class GroupRunner:
         kept = sum(1 for r in episode if record_key(r) in self.before)
         sweep_run = {"wall_s": wall, "episodes_run": ran, "episodes_kept": kept,
                      "episodes_per_hour": 3600.0 * ran / wall if wall > 0 and ran else None,
-                     "houses": len(self.catalog), "groups": [self.runs[g.index] for g in groups]}
+                     "houses": len(self.catalog), "groups": [self.runs[g.index] for g in groups],
+                     "executor": ({"kind": "local"} if self.executor is None
+                                  else self.executor.describe())}
         sweep_run["points"] = {p.name: {
             "episodes_run": sum(1 for r in episode if r.get("point") == p.name
                                 and record_key(r) not in self.before),

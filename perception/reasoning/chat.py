@@ -346,6 +346,11 @@ class ChatReasoner:
                 "response_format": self.response_format, "response_format_note": self._format_note,
                 "concurrency": self.concurrency}
 
+    def latencies(self) -> list[float]:
+        """The seconds of every answered request so far (to pool several clients' figures)."""
+        with self._stats.lock:
+            return list(self._stats.latency)
+
     # -- transport ---------------------------------------------------------------------------
 
     def _send(self, body: dict) -> dict:
