@@ -168,7 +168,7 @@ def _parser() -> argparse.ArgumentParser:
     br = bench_sub.add_parser("ray", help="episodes per hour on a local Ray cluster (one and two "
                               "workers) against a run in this process, same episodes")
     _run_args(br)
-    br.set_defaults(out=Path("bench-results/ray"), episodes=32)
+    br.set_defaults(out=Path("bench-results/ray"), episodes=64)
     br.add_argument("--repeats", type=int, default=1,
                     help="passes over the four runs, alternating their order; medians reported")
     rep = bench_sub.add_parser("report", help="the benchmarks' markdown tables from their JSON "

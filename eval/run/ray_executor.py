@@ -125,16 +125,19 @@ class EvalWorker:
 
         enable_compilation_cache()
         self.cpus = cpus
-        self._built = None  # (agent, feed, catalog, reasoner, sample)
+        self._agent = None  # (agent_key, agent, catalog, reasoner, notes)
+        self._feed, self._sample = None, set()
         self._first_step: float | None = None
 
     def pid(self) -> int:
         return os.getpid()
 
     def setup(self, recipe: WorkerRecipe) -> dict:
-        """Build the agent and an empty feed for ``recipe``; returns the notes on its backends
-        (which model each backend stands for), or ``{"missing": [paths]}``: the run's files
-        this node lacks (all of them with ``run.ray_ship_data``) and ``recipe`` does not ship."""
+        """Build the agent (kept from the last call while the config's ``agent_key`` is the
+        same: a sweep's rounds) and an empty feed for ``recipe``; returns the notes on its
+        backends (which model each backend stands for), or ``{"missing": [paths]}``: the run's
+        files this node lacks (all of them with ``run.ray_ship_data``) and ``recipe`` does not
+        ship."""
         import ray
         from perception.backends import make_backends
 
@@ -142,33 +145,40 @@ class EvalWorker:
         from eval.run.config import backend_specs, protocol_of
         from eval.run.episode_feed import EpisodeFeed
         from eval.run.evaluate import make_reasoner_from_config, settings_from_config
+        from eval.run.ray_data import missing_paths, unpack, with_paths
+        from eval.run.sweep_spec import agent_key
         from eval.world.scene_catalog import open_catalog
 
-        from eval.run.ray_data import missing_paths, unpack, with_paths
-
-        self._built = None  # the last agent goes before the next is built
         cfg = recipe.config
         wanted = missing_paths(cfg.run, force=cfg.run.ray_ship_data)
         if any(p not in recipe.shipped for p in wanted):
             return {"missing": [p for p in wanted if p not in recipe.shipped]}
-        cfg = with_paths(cfg, {p: unpack(ray.get(recipe.shipped[p])) for p in wanted})
+        self.close()
+        key = agent_key(cfg)
+        if self._agent is None or self._agent[0] != key:
+            self._agent = None  # the last agent goes before the next is built
+            cfg = with_paths(cfg, {p: unpack(ray.get(recipe.shipped[p])) for p in wanted})
+            run = cfg.run
+            catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
+                                   seed=run.seed)
+            geometry, segmentation = make_backends(backend_specs(cfg))
+            reasoner = make_reasoner_from_config(cfg)
+            agent = BatchAgent(settings_from_config(cfg), geometry, segmentation, reasoner,
+                               run.batch_size)
+            notes = {"geometry": geometry.description, "segmentation": segmentation.description,
+                     "reasoning": getattr(reasoner, "description", reasoner.name),
+                     "node": os.uname().nodename, "pid": os.getpid()}
+            self._agent = (key, agent, catalog, reasoner, notes)
+        _, agent, catalog, _, notes = self._agent
         run = cfg.run
-        catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
-                               seed=run.seed)
-        geometry, segmentation = make_backends(backend_specs(cfg))
-        reasoner = make_reasoner_from_config(cfg)
-        agent = BatchAgent(settings_from_config(cfg), geometry, segmentation, reasoner,
-                           run.batch_size)
         feed = EpisodeFeed(catalog, [], agent.pool, run.seed, protocol_of(cfg),
                            prefetch=run.prefetch)
         if recipe.points is not None:
             from eval.run.sweep import PointFeed
 
             feed = PointFeed(feed, list(recipe.points))
-        self._built = (agent, feed, catalog, reasoner, set(recipe.sample))
-        return {"geometry": geometry.description, "segmentation": segmentation.description,
-                "reasoning": getattr(reasoner, "description", reasoner.name),
-                "node": os.uname().nodename, "pid": os.getpid()}
+        self._feed, self._sample = feed, set(recipe.sample)
+        return notes
 
     def advance(self, units: Sequence[tuple], more: bool, budget_s: float = ADVANCE_S) -> dict:
         """Queue ``units`` ((HousePlan, done keys, recorded scenes)) and step until about
@@ -182,7 +192,7 @@ class EvalWorker:
         """
         from eval.run.scheduler import job_key, sample_arrays, tagged
 
-        agent, feed, _, _, sample = self._built
+        agent, feed, sample = self._agent[1], self._feed, self._sample
         for plan, done, recorded in units:
             feed.add([plan], set(done), set(recorded))
         started, out = time.monotonic(), []
@@ -213,12 +223,14 @@ class EvalWorker:
         """The agent's figures (``eval.run.evaluate.agent_stats``)."""
         from eval.run.evaluate import agent_stats
 
-        agent, feed, catalog, reasoner, _ = self._built
+        _, agent, catalog, reasoner, _ = self._agent
         return agent_stats(agent, catalog, reasoner)
 
     def close(self) -> None:
-        if self._built is not None:
-            self._built[1].close()
+        """Stop the feed's prefetch thread."""
+        if self._feed is not None:
+            self._feed.close()
+            self._feed = None
 
 
 class RayPool:
