@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import statistics
 from pathlib import Path
 
@@ -54,6 +55,7 @@ def run(cfg, repeats: int = 1, out: Path = Path("bench-results/ray")) -> dict:
     passes: dict[str, list[dict]] = {name: [] for name, _, _ in CONFIGS}
     reference, agree = None, True
     for r in range(repeats):
+        shutil.rmtree(out / f"pass{r}", ignore_errors=True)  # an earlier bench's runs
         order = CONFIGS if r % 2 == 0 else CONFIGS[::-1]
         for name, ray, cpus in order:
             folder = out / f"pass{r}" / name.replace(" ", "")
