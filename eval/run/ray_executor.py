@@ -39,8 +39,7 @@ from eval.run.config import parse_ray
 from eval.run.scheduler import CtrlC, RecordBook, RunFiles, _scene_key, record_key
 
 __all__ = ["RAY_MISSING", "RayError", "WorkersLost", "WorkerRecipe", "EvalWorker", "RayPool",
-           "ray_pool",
-           "RayScheduler", "merge_stats"]
+           "ray_pool", "close_pool", "RayScheduler", "merge_stats"]
 
 RAY_MISSING = ("--ray needs Ray, an optional dependency: pip install -e '.[ray]' "
                "(make setup installs it)")
