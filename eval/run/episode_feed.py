@@ -137,7 +137,7 @@ class EpisodeFeed:
         self._held: int | None = None  # the pool slot of the house being handed out
         self._release: int | None = None
         self._pending: dict[int, Future] = {}  # catalog index: (scene, episodes, error)
-        self._last: tuple[int, tuple] | None = None  # the last house opened, prepared
+        self._last: tuple[int, tuple] | None = None  # the house opened last, if opened next too
         self._executor = ThreadPoolExecutor(1, "mvpnav-prefetch") if prefetch else None
 
     def add(self, plans: Sequence[HousePlan], done: set[str] = frozenset(),
@@ -188,7 +188,10 @@ class EpisodeFeed:
             prepared = self._last[1]
         else:
             prepared = self._prepare(plan)
-        self._last = (plan.index, prepared)
+        # kept only for a share of the same house next (a Ray worker's): else it would keep
+        # a released house alive
+        same_next = k + 1 < len(self.plans) and self.plans[k + 1].index == plan.index
+        self._last = (plan.index, prepared) if same_next else None
         scene, episodes, error = prepared
         self._prefetch_after(k)
         if error is not None:

@@ -32,7 +32,7 @@ from eval.world.scene_catalog import SceneCatalog, open_catalog
 from eval.run.scheduler import RunFiles, Scheduler
 
 __all__ = ["settings_from_config", "make_reasoner_from_config", "plan_run", "run_eval",
-           "agent_stats"]
+           "backend_notes", "agent_stats"]
 
 
 MAP_NOTE = ("each episode's map spans its scene's raster grid (the house's bounding box, not its "
@@ -162,8 +162,7 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
         "houses": len(catalog), "executor": executor,
         # a backend that calls a model counts its requests (this process's, not a resumed
         # run's earlier ones)
-        **{k: v for k, v in (stats or {}).items() if k != "reasoning"},
-        "reasoning": _without_samples((stats or {}).get("reasoning")),
+        **(stats or {"reasoning": None}),
     }
     write_summary(out, summary)
     records = files.read_records()
@@ -188,18 +187,24 @@ def _local_scheduler(cfg: EvalConfig, catalog, plans, files: RunFiles, keys, sam
                           sample=sample, keys=keys)
 
     def after():
-        notes = {"geometry": geometry.description, "segmentation": segmentation.description,
-                 "reasoning": getattr(reasoner, "description", reasoner.name)}
-        return notes, agent_stats(agent, catalog, reasoner)
+        return backend_notes(geometry, segmentation, reasoner), agent_stats(agent, catalog,
+                                                                            reasoner)
 
     return scheduler, after
 
 
-def agent_stats(agent, catalog, reasoner) -> dict:
+def backend_notes(geometry, segmentation, reasoner) -> dict:
+    """The summary's notes on what stood in for which model: each backend's description."""
+    return {"geometry": geometry.description, "segmentation": segmentation.description,
+            "reasoning": getattr(reasoner, "description", reasoner.name)}
+
+
+def agent_stats(agent, catalog, reasoner, latencies: bool = False) -> dict:
     """The summary's figures of one agent: houses loaded, scene cache, pool, compilations,
-    reasoning requests (``stats()`` of a backend that calls a model, with its ``latencies``)."""
+    reasoning requests (``stats()`` of a backend that calls a model; with ``latencies``, also
+    every request's seconds, for ``ray_executor.merge_stats`` to pool)."""
     reasoning = reasoner.stats() if hasattr(reasoner, "stats") else None
-    if reasoning is not None and hasattr(reasoner, "latencies"):
+    if reasoning is not None and latencies:
         reasoning = {**reasoning, "latencies": reasoner.latencies()}
     return {
         "houses_loaded": agent.pool.loads,
@@ -209,12 +214,6 @@ def agent_stats(agent, catalog, reasoner) -> dict:
                          "stage solver crop shapes": sorted("x".join(map(str, k))
                                                             for k in agent.planner._stages)},
         "reasoning": reasoning}
-
-
-def _without_samples(reasoning: dict | None) -> dict | None:
-    """The reasoning figures less the raw latencies (kept to pool several workers')."""
-    return None if reasoning is None else {k: v for k, v in reasoning.items()
-                                           if k != "latencies"}
 
 
 def _videos(out: Path, records: list[dict], k: int) -> dict[str, str]:

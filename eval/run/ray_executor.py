@@ -31,7 +31,7 @@ import dataclasses
 import os
 import re
 import time
-from collections import deque
+from collections import Counter, deque
 from pathlib import Path
 from typing import Sequence
 
@@ -43,6 +43,8 @@ __all__ = ["RAY_MISSING", "RayError", "WorkersLost", "WorkerRecipe", "EvalWorker
 
 RAY_MISSING = ("--ray needs Ray, an optional dependency: pip install -e '.[ray]' "
                "(make setup installs it)")
+
+
 class RayError(RuntimeError):
     """Ray cannot be used: not installed, or the cluster cannot hold a worker."""
 
@@ -67,39 +69,32 @@ class WorkerRecipe:
 
 
 def merge_stats(stats: Sequence[dict]) -> dict:
-    """The workers' ``agent_stats`` as one: counts summed, shapes joined, latencies pooled
-    (medians and percentiles over every worker's requests)."""
-    import numpy as np
+    """The workers' ``agent_stats`` (with ``latencies``) as one: counts summed, shapes joined,
+    latencies pooled (medians and percentiles over every worker's requests)."""
+    from perception.reasoning.chat import latency_summary
 
+    steps = Counter()
+    for s in stats:
+        steps.update(s["compilations"]["step per pool shape"])
     out = {"houses_loaded": sum(s["houses_loaded"] for s in stats),
            "scene_cache": {k: sum(s["scene_cache"][k] for s in stats) for k in ("hits", "misses")},
            "pool": {"slots": sum(s["pool"]["slots"] for s in stats),
-                    "shapes": sorted({tuple(x) for s in stats for x in s["pool"]["shapes"]})},
-           "compilations": {"step per pool shape": {}, "stage solver crop shapes": sorted(
-               {x for s in stats for x in s["compilations"]["stage solver crop shapes"]})}}
-    out["pool"]["shapes"] = [list(x) for x in out["pool"]["shapes"]]
-    steps = out["compilations"]["step per pool shape"]
-    for s in stats:
-        for shape, n in s["compilations"]["step per pool shape"].items():
-            steps[shape] = steps.get(shape, 0) + n
+                    "shapes": [list(x) for x in sorted({tuple(x) for s in stats
+                                                        for x in s["pool"]["shapes"]})]},
+           "compilations": {"step per pool shape": dict(steps), "stage solver crop shapes": sorted(
+               {x for s in stats for x in s["compilations"]["stage solver crop shapes"]})},
+           "reasoning": None}
     reasoning = [s["reasoning"] for s in stats if s["reasoning"] is not None]
-    if not reasoning:
-        out["reasoning"] = None
-        return out
-    merged = dict(reasoning[0])
-    for key in ("requests", "valid_replies", "cache_hits", "fallbacks"):
-        merged[key] = sum(r[key] for r in reasoning)
-    failures: dict[str, int] = {}
-    for r in reasoning:
-        for why, n in r["failures"].items():
-            failures[why] = failures.get(why, 0) + n
-    merged["failures"] = dict(sorted(failures.items()))
-    latency = np.array([x for r in reasoning for x in r.get("latencies", [])], np.float64)
-    merged["latency_s"] = None if latency.size == 0 else {
-        "median": float(np.median(latency)), "p95": float(np.percentile(latency, 95)),
-        "max": float(latency.max())}
-    merged.pop("latencies", None)
-    out["reasoning"] = merged
+    if reasoning:
+        merged = {k: v for k, v in reasoning[0].items() if k != "latencies"}
+        for key in ("requests", "valid_replies", "cache_hits", "fallbacks"):
+            merged[key] = sum(r[key] for r in reasoning)
+        failures = Counter()
+        for r in reasoning:
+            failures.update(r["failures"])
+        merged["failures"] = dict(sorted(failures.items()))
+        merged["latency_s"] = latency_summary([x for r in reasoning for x in r["latencies"]])
+        out["reasoning"] = merged
     return out
 
 
@@ -143,7 +138,8 @@ class EvalWorker:
         from eval.agent import BatchAgent
         from eval.run.config import backend_specs, protocol_of
         from eval.run.episode_feed import EpisodeFeed
-        from eval.run.evaluate import make_reasoner_from_config, settings_from_config
+        from eval.run.evaluate import (backend_notes, make_reasoner_from_config,
+                                       settings_from_config)
         from eval.run.ray_data import missing_paths, unpack, with_paths
         from eval.run.sweep_spec import agent_key
         from eval.world.scene_catalog import open_catalog
@@ -164,10 +160,8 @@ class EvalWorker:
             reasoner = make_reasoner_from_config(cfg)
             agent = BatchAgent(settings_from_config(cfg), geometry, segmentation, reasoner,
                                run.batch_size)
-            notes = {"geometry": geometry.description, "segmentation": segmentation.description,
-                     "reasoning": getattr(reasoner, "description", reasoner.name),
-                     "node": os.uname().nodename, "pid": os.getpid()}
-            self._agent = (key, agent, catalog, reasoner, notes)
+            self._agent = (key, agent, catalog, reasoner,
+                           backend_notes(geometry, segmentation, reasoner))
         _, agent, catalog, _, notes = self._agent
         run = cfg.run
         feed = EpisodeFeed(catalog, [], agent.pool, run.seed, protocol_of(cfg),
@@ -223,7 +217,7 @@ class EvalWorker:
         from eval.run.evaluate import agent_stats
 
         _, agent, catalog, reasoner, _ = self._agent
-        return agent_stats(agent, catalog, reasoner)
+        return agent_stats(agent, catalog, reasoner, latencies=True)
 
     def close(self) -> None:
         """Stop the feed's prefetch thread."""
@@ -527,7 +521,7 @@ class RayScheduler(RecordBook):
                 lose(worker, error)
                 continue
             notes = notes or got
-        return {k: v for k, v in notes.items() if k not in ("node", "pid")}
+        return notes
 
     def _take(self, out: dict, units: list) -> None:
         """Write the records of an ``advance`` call and strike them off the worker's units."""

@@ -37,7 +37,7 @@ from eval.agent import BatchAgent, EpisodeJob
 from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, config_to_dict, planner_params,
                              protocol_of)
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
-from eval.run.evaluate import MAP_NOTE
+from eval.run.evaluate import MAP_NOTE, backend_notes
 from eval.run.progress import Progress
 from eval.run.report import METRICS, _figure, _md_table, _save, summarize, write_summary
 from eval.run.scheduler import ResumeError, RunFiles, Scheduler, _scene_key, record_key
@@ -217,9 +217,7 @@ class GroupRunner:
         if key not in self._setups:
             geometry, segmentation = make_backends(backend_specs(cfg))
             reasoner = make_reasoner_from_config(cfg)
-            notes = {"geometry": geometry.description, "segmentation": segmentation.description,
-                     "reasoning": getattr(reasoner, "description", reasoner.name),
-                     "map": MAP_NOTE}
+            notes = {**backend_notes(geometry, segmentation, reasoner), "map": MAP_NOTE}
             self._setups[key] = {"backends": (geometry, segmentation, reasoner), "notes": notes}
         return self._setups[key]
 
@@ -251,9 +249,10 @@ class GroupRunner:
     def run(self, group: SweepGroup, label: str | None = None) -> None:
         """Run ``group``'s unfinished jobs (``label``, when given, heads a line in the log)."""
         run = self.cfg.run
-        if run.ray is None or self.done(group):  # on Ray the workers build the backends
+        finished = self.done(group)
+        if run.ray is None or finished:  # on Ray the workers build the backends
             self.notes[group.index] = self._setup(group.config)["notes"]
-        if self.done(group):
+        if finished:
             self.runs[group.index] = {"wall_s": 0.0, "episodes_run": 0}
             return
         started = time.perf_counter()

@@ -172,6 +172,15 @@ def _png_url(image: np.ndarray) -> str:
 _FORMATS = ("json_schema", "json_object+schema", "json_object")
 
 
+def latency_summary(seconds: Sequence[float]) -> dict | None:
+    """``{"median", "p95", "max"}`` of request latencies in seconds; None for none."""
+    latency = np.asarray(seconds, np.float64)
+    if latency.size == 0:
+        return None
+    return {"median": float(np.median(latency)), "p95": float(np.percentile(latency, 95)),
+            "max": float(latency.max())}
+
+
 def _refuses_format(err: urllib.error.HTTPError) -> bool:
     """Whether an error status may be a refusal of the request's ``response_format``: 400 or 422,
     or a server error whose body names it (llama-cpp-python's server answers an unknown type
@@ -335,14 +344,11 @@ class ChatReasoner:
         ``response_format`` sent (with why, where the server refused ``json_schema``)."""
         st = self._stats
         with st.lock:
-            latency = np.array(st.latency, np.float64)
             return {
                 "backend": self.name, "model": self.model, "requests": st.requests,
                 "valid_replies": st.valid, "cache_hits": st.cache_hits,
                 "fallbacks": st.fallbacks, "failures": dict(sorted(st.failures.items())),
-                "latency_s": None if latency.size == 0 else {
-                    "median": float(np.median(latency)),
-                    "p95": float(np.percentile(latency, 95)), "max": float(latency.max())},
+                "latency_s": latency_summary(st.latency),
                 "response_format": self.response_format, "response_format_note": self._format_note,
                 "concurrency": self.concurrency}
 
