@@ -11,7 +11,7 @@ agent and episode feed.
 
 The driver (``RayScheduler``) cuts the run into units, a house's episodes (at most a batch of
 them; a big house is shared out), and hands each worker units as its slots free up: every call
-to ``EvalWorker.advance`` tops the worker up to two batches of jobs and returns the records
+to ``EvalWorker.advance`` tops the worker up to its slots and one unit queued and returns the records
 finished in the meantime (about every ``ADVANCE_S`` seconds), so the worker's slots never drain
 between calls and a slow worker holds nobody back. Within a unit the worker's feed runs the
 longest episodes first, as a local run does. The driver alone appends ``episodes.jsonl``, saves
@@ -364,9 +364,12 @@ class RayScheduler(RecordBook):
         self.points = list(points) if points is not None else None
         self.plan_errors = list(plan_errors)
         batch = recipe.config.run.batch_size
-        self.target = 2 * batch  # jobs a worker holds: its slots and a batch queued
         # episodes per unit: half a batch, so the last units spread over the workers
         self.chunk = max(1, -(-batch // (2 * len(self.points or [None]))))
+        # jobs a worker holds: its slots and one unit queued (a slot frees about every 2 s of
+        # a 1,500-episode-per-hour worker; more queued would sit there while another worker
+        # drains at the end of the run)
+        self.target = batch + self.chunk * len(self.points or [None])
         self.notes: dict | None = None
         self.stats: dict | None = None
         self.driver_cpu_s: float | None = None  # this process's CPU time in run()
