@@ -115,3 +115,4 @@ run:
   ray: null                  # run on Ray: local:N, auto or a cluster's address (--ray)
   ray_cpus_per_worker: null  # CPUs per Ray worker (null: the cores shared out; 1 on a cluster)
   ray_ship_data: false       # send the scene files to every Ray worker (else only where missing)
+  record_decisions: false    # keep every stage decision in DIR/decisions/ (mvpnav tune reads them)

@@ -40,6 +40,19 @@ def semantic_attraction(entities: Entities, params: PlannerParams, grid: GridSpe
     return jnp.matmul(gy.T * weight[None, :], gx, precision=jax.lax.Precision.HIGHEST)
 
 
+def entity_attraction(
+    points: jnp.ndarray, entities: Entities, params: PlannerParams
+) -> jnp.ndarray:
+    """``f32[...]``: :func:`semantic_attraction` at ``points`` ``f32[..., 2]`` (x, y) instead of
+    on a grid; ``entities``' leaves may carry the points' leading axes (``[..., N]``: each point
+    its own entities)."""
+    sigma = entity_sigma(entities, params)  # [..., N]
+    eta = jnp.where(entities.explored, params.eta_explored, 1.0)
+    weight = jnp.where(entities.valid, entities.score * eta, 0.0)
+    d2 = jnp.sum((points[..., None, :] - entities.center) ** 2, axis=-1)  # [..., N]
+    return jnp.sum(weight * jnp.exp(-d2 / (2.0 * sigma**2)), axis=-1)
+
+
 def frontier_mask(obstacle: jnp.ndarray, unknown: jnp.ndarray) -> jnp.ndarray:
     """``bool[H, W]``: known free cells with an unknown 4-neighbour."""
     u = jnp.pad(unknown, 1, constant_values=False)
@@ -59,11 +72,17 @@ def directional_layer(
     xs, ys = grid.cell_centers()
     dx = xs[None, :] - pose[0]
     dy = ys[:, None] - pose[1]
-    dtheta = wrap_angle(jnp.arctan2(dy, dx) - heading)
-    gauss = jnp.exp(-(dtheta**2) / (2.0 * params.sigma_theta**2))
     half = 0.5 * grid.cell_size
     own_cell = (jnp.abs(dx) <= half) & (jnp.abs(dy) <= half)
-    return jnp.where((jnp.abs(dtheta) <= jnp.pi / 2) & ~own_cell, gauss, 0.0)
+    gain = directional_gain(wrap_angle(jnp.arctan2(dy, dx) - heading), params)
+    return jnp.where(own_cell, 0.0, gain)
+
+
+def directional_gain(dtheta: jnp.ndarray, params: PlannerParams) -> jnp.ndarray:
+    """``exp(-dtheta^2 / (2 sigma_theta^2)) * 1(|dtheta| <= pi/2)`` at bearings ``dtheta`` (any
+    shape, radians from the heading): :func:`directional_layer` at given bearings."""
+    gauss = jnp.exp(-(dtheta**2) / (2.0 * params.sigma_theta**2))
+    return jnp.where(jnp.abs(dtheta) <= jnp.pi / 2, gauss, 0.0)
 
 
 def traversability_layer(
@@ -139,19 +158,41 @@ def value_layers_and_obstacle_distance(
             f"value_layers: obstacle {obstacle.shape} and unknown {unknown.shape} must match "
             f"grid.shape {grid.shape}"
         )
-    pose = jnp.asarray(pose, jnp.float32)
     c = grid.cell_size
+    d_frontier = distance_transform(frontier_mask(obstacle, unknown), c)
+    d_obstacle = distance_transform(obstacle, c)
+    layers = value_layers_from_distances(
+        d_frontier, d_obstacle, distance_transform(unknown, c), entities, pose, heading, params,
+        grid, explore
+    )
+    return layers, d_obstacle
+
+
+def value_layers_from_distances(
+    d_frontier: jnp.ndarray,
+    d_obstacle: jnp.ndarray,
+    d_unknown: jnp.ndarray,
+    entities: Entities,
+    pose: jnp.ndarray,
+    heading: jnp.ndarray,
+    params: PlannerParams,
+    grid: GridSpec,
+    explore: jnp.ndarray | float | None = None,
+) -> ValueLayers:
+    """:func:`value_layers` given the maps' distance transforms ``f32[H, W]`` (metres to the
+    nearest frontier, obstacle and unknown cell), which no :class:`PlannerParams` leaf changes:
+    for evaluating many settings on the same maps, the transforms (most of the cost) once. The
+    other arguments are :func:`value_layers`'."""
+    pose = jnp.asarray(pose, jnp.float32)
     attraction = semantic_attraction(entities, params, grid)
     if explore is None:
         scored = entities.valid & (entities.score > 0)
         explore = jnp.where(jnp.any(scored), 0.0, 1.0)
-    d_frontier = distance_transform(frontier_mask(obstacle, unknown), c)
     reward = jnp.asarray(explore, jnp.float32) * exploration_reward(d_frontier, params)
     semantic = jnp.minimum(attraction + reward, 1.0)
     directional = directional_layer(pose, jnp.asarray(heading, jnp.float32), params, grid)
-    d_obstacle = distance_transform(obstacle, c)
-    trav = traversability_layer(d_obstacle, distance_transform(unknown, c), params)
-    return ValueLayers(semantic, directional, trav, semantic * directional * trav), d_obstacle
+    trav = traversability_layer(d_obstacle, d_unknown, params)
+    return ValueLayers(semantic, directional, trav, semantic * directional * trav)
 
 
 def midterm_goal(total: jnp.ndarray, grid: GridSpec, fallback: jnp.ndarray | None = None):

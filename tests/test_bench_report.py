@@ -135,8 +135,14 @@ RAY = {"stamp": STAMP, "episodes": 32, "scenes": "procedural", "batch_size": 8, 
                                       ("1 worker x 1 core", "local:1", 1, 1000.0, 30.0),
                                       ("2 workers x 1 core", "local:2", 1, 1800.0, 25.5),
                                       ("1 worker x 2 cores", "local:1", 2, 1520.0, 27.0)]]}
+TUNE = {"stamp": STAMP, "decisions": 1000, "recorded": 412, "from_run": "x",
+        "groups": [{"decisions": 600, "cells": 1024, "entities": 32},
+                   {"decisions": 400, "cells": 4096, "entities": 32}],
+        "live_cells": 2_100_000, "prepare_s": 41.0, "compile_s": 6.5,
+        "step_s": 0.25, "steps_timed": 10, "reference_step_s": 170.0, "reference_sample": 20,
+        "speedup": 680.0}
 RESULTS = {"kernels": KERNELS, "sim": SIM, "perception": PERCEPTION, "eval": EVAL,
-           "scale": SCALE, "scale-long": LONG, "sweep": SWEEP, "chat": CHAT, "ray": RAY}
+           "scale": SCALE, "scale-long": LONG, "sweep": SWEEP, "chat": CHAT, "ray": RAY, "tune": TUNE}
 
 
 def _write_results(folder: Path, names=report.BENCHMARKS) -> Path:
@@ -199,6 +205,11 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
     assert "| local | 1600 | 20.0 | - |" in ray
     assert "one: 1.80x; one worker of both cores over the local run: 0.95x" in ray
     assert "median of 2 alternating pass(es); records DIFFER between runs." in ray
+    tune = rendered["tune"]
+    assert "| jit + grad + Adam (compiled) | 0.250 |" in tune
+    assert "(17 evaluations) | 170.0 |" in tune and "680x the reference" in tune
+    assert "1000 decisions (of 412 recorded, tiled), 2,100,000 cells, padded to 2,252,800 in 2 " \
+        "groups" in tune
 
 
 def test_bench_sweep_alternates_the_runs_and_reports_medians_and_their_ratio(tmp_path,

@@ -23,7 +23,7 @@ CHANGELOG = REPO / "CHANGELOG.md"
 SEQUENTIAL = {"README.md"}
 NOT_RUN = "# not run:"
 BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat",
-              "ray")
+              "ray", "tune")
 
 FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```[ \t]*$", re.S | re.M)
 

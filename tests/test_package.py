@@ -37,14 +37,17 @@ def _imports(path):
 
 
 def test_imports_point_down_the_layers():
-    """``eval/__init__``'s rule: world < agent < run < bench; perception reads only the category
-    names of the world; mvpnav_jax imports nothing of the project."""
+    """``eval/__init__``'s rule: world < agent < run < tune < bench; perception reads only the
+    category names of the world; mvpnav_jax imports nothing of the project."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    forbidden = {"mvpnav_jax": ("perception", "eval"), "eval.world": ("eval.agent", "eval.run", "eval.bench"),
-                 "eval.agent": ("eval.run", "eval.bench"), "eval.run": ("eval.bench",)}  # fmt: skip
-    allowed = {"eval/run/cli.py": ("eval.bench",)}  # the command line starts the benchmarks
+    forbidden = {"mvpnav_jax": ("perception", "eval"),
+                 "eval.world": ("eval.agent", "eval.run", "eval.tune", "eval.bench"),
+                 "eval.agent": ("eval.run", "eval.tune", "eval.bench"),
+                 "eval.run": ("eval.tune", "eval.bench"), "eval.tune": ("eval.bench",)}
+    # the command line starts the tuning and the benchmarks
+    allowed = {"eval/run/cli.py": ("eval.tune", "eval.bench")}
 
     def under(name, prefixes):
         return any((name + ".").startswith(p + ".") for p in prefixes)

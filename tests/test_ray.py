@@ -85,8 +85,21 @@ def ray_cluster():
 @pytest.fixture(scope="module")
 def local_eight(tmp_path_factory):
     out = tmp_path_factory.mktemp("local")
-    run_eval(load_config(None, EIGHT + [f"run.out={out}"]), progress=False)
+    run_eval(load_config(None, EIGHT + [f"run.out={out}", "run.record_decisions=true"]),
+             progress=False)
     return out
+
+
+def _same_decisions(a: Path, b: Path) -> None:
+    import numpy as np
+
+    names = sorted(p.name for p in (a / "decisions").iterdir())
+    assert names and names == sorted(p.name for p in (b / "decisions").iterdir())
+    for name in names:
+        with np.load(a / "decisions" / name) as x, np.load(b / "decisions" / name) as y:
+            assert sorted(x.files) == sorted(y.files)
+            for k in x.files:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=f"{name}: {k}")
 
 
 @pytest.mark.ray
@@ -108,8 +121,8 @@ def test_a_worker_killed_mid_run_loses_nothing_and_records_equal_a_local_run(
         return take(self, out, units)
 
     monkeypatch.setattr(RayScheduler, "_take", take_and_kill)
-    summary = run_eval(load_config(None, EIGHT + [f"run.out={tmp_path}", "run.ray=local:2"]),
-                       progress=False)
+    summary = run_eval(load_config(None, EIGHT + [f"run.out={tmp_path}", "run.ray=local:2",
+                                                  "run.record_decisions=true"]), progress=False)
     assert killed
     executor = summary["run"]["executor"]
     assert executor["kind"] == "ray" and executor["workers"] == 2
@@ -118,6 +131,7 @@ def test_a_worker_killed_mid_run_loses_nothing_and_records_equal_a_local_run(
     # the folder is a local run's: samples for the report, the checkpoint of every episode
     assert sorted(p.name for p in (tmp_path / "samples").iterdir()) == \
         sorted(p.name for p in (local_eight / "samples").iterdir())
+    _same_decisions(tmp_path, local_eight)  # the workers send them with the records
     assert (tmp_path / "report.md").exists()
     local = json.loads((local_eight / "summary.json").read_text())["run"]
     assert local["executor"] == {"kind": "local"}

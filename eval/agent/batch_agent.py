@@ -64,6 +64,7 @@ from perception.stage import StageBuffer
 
 from .mapping import approach_point, entity_view, frontier_sectors, target_gap, wrap
 from .planning import CROP_STEP, Planner, disc_window
+from .decision_records import DecisionLog
 from .recorded_stage import stage_arrays
 from .records import ActionLog, episode_record
 from .settings import AgentSettings
@@ -93,13 +94,15 @@ class EpisodeJob:
 
 @dataclasses.dataclass
 class EpisodeOutcome:
-    """A finished episode: its record (metrics and what happened), the path and, for the first
-    decision of sampled episodes, the value layers."""
+    """A finished episode: its record (metrics and what happened), the path, for the first
+    decision of sampled episodes the value layers, and, when asked for, every stage decision
+    (``decision_records.DecisionLog.arrays``)."""
 
     job: EpisodeJob
     record: dict
     trajectory: np.ndarray  # f32[T, 2] world (x, y)
     snapshot: dict | None = None
+    decisions: dict | None = None
 
 
 @dataclasses.dataclass
@@ -134,6 +137,7 @@ class _Slot:
     snapshot: dict | None = None
     want_snapshot: bool = False
     log: ActionLog | None = None
+    decisions: DecisionLog | None = None  # every stage decision, when the run records them
     direction: str = ""  # the latest explore direction
     verdict: str = ""  # the judge's latest answer
     value: np.ndarray | None = None  # the current stage's fused value map, when observed
@@ -271,11 +275,13 @@ class BatchAgent:
         """Whether a slot holds an episode, or an episode an error ended awaits ``step``."""
         return bool(self._failed) or any(s is not None for s in self.slots)
 
-    def start(self, slot: int, job: EpisodeJob, snapshot: bool = False) -> None:
-        """Begin ``job`` in ``slot`` (free); ``snapshot`` keeps its first value map. An error
-        ends the episode at once (the next ``step`` returns its record)."""
+    def start(self, slot: int, job: EpisodeJob, snapshot: bool = False,
+              decisions: bool = False) -> None:
+        """Begin ``job`` in ``slot`` (free); ``snapshot`` keeps its first value map,
+        ``decisions`` every stage decision (``EpisodeOutcome.decisions``). An error ends the
+        episode at once (the next ``step`` returns its record)."""
         try:
-            self._start(slot, job, snapshot)
+            self._start(slot, job, snapshot, decisions)
         except Exception as error:  # noqa: BLE001 (the episode's record names it)
             s, self.slots[slot] = self.slots[slot], None
             self.sim.done[slot] = True
@@ -284,7 +290,7 @@ class BatchAgent:
             self._failed.append(EpisodeOutcome(job, self._error_record(job, s, "start", error),
                                                np.zeros((0, 2), np.float32)))
 
-    def _start(self, slot: int, job: EpisodeJob, snapshot: bool) -> None:
+    def _start(self, slot: int, job: EpisodeJob, snapshot: bool, decisions: bool) -> None:
         ep = job.episode
         params = self._params_of(job)
         house = self.pool.acquire(ep.scene_id, job.load_scene)
@@ -297,7 +303,7 @@ class BatchAgent:
         s = _Slot(job=job, house=house, scene=scene, main=spec.main, sub=spec.sub,
                   todo=self.settings.turns_per_scan, rng=np.random.default_rng(job.seed),
                   want_snapshot=snapshot,
-                  log=ActionLog())
+                  log=ActionLog(), decisions=DecisionLog() if decisions else None)
         s.positions.append(np.asarray(ep.start_position, np.float32))
         self.slots[slot] = s
         for row, value in zip(jax.tree_util.tree_leaves(self.params),
@@ -697,6 +703,9 @@ class BatchAgent:
                 self.params.replan_radius[b])
             s.needs_stage, s.stage_steps = False, 0
             s.log.stage_starts.append(len(s.log.actions))
+            if s.decisions is not None:
+                self._record_decision(b, k, s, entities, poses[k], headings[k], explore[k],
+                                      goal[k], use_goal[k], goals[k], has_goal[k])
             if not has_goal[k]:  # nothing to go to: wander, then look again
                 s.phase, s.todo = RECOVER, cfg.recovery_steps
                 s.recovery_turn = TURN_LEFT if s.rng.random() < 0.5 else TURN_RIGHT
@@ -708,6 +717,18 @@ class BatchAgent:
                     s.snapshot = self._snapshot(b, inputs, plan)
                 if self.observer is not None:
                     s.value = np.asarray(plan.layers.total)
+
+    def _record_decision(self, b, k, s: _Slot, entities, pose, heading, explore, goal, use_goal,
+                         g_mid, has_goal) -> None:
+        """Slot ``b``'s stage plan into its decision log: the maps it was planned on (relaxed
+        where ``_uninflated_where_cut_off`` relaxed them), its row ``k`` of ``entities``."""
+        obstacle, unknown = self._maps(b, "obstacle", "unknown")
+        s.decisions.add(stage=s.stage, step=len(s.log.actions), obstacle=obstacle,
+                        unknown=unknown,
+                        entities=jax.tree_util.tree_map(lambda x: np.asarray(x)[k], entities),
+                        pose=pose, heading=heading, explore=explore, goal=goal,
+                        use_goal=use_goal, mode=s.mode, g_mid=g_mid, has_goal=has_goal,
+                        params=jax.tree_util.tree_map(lambda x: x[b], self.params))
 
     def _decide(self, rows: list[int], poses: np.ndarray) -> dict:
         """The reasoning backend's decisions for the slots ``rows`` (map-frame ``poses`` f32[E, 3]):
@@ -936,7 +957,9 @@ class BatchAgent:
             log=s.log.fields(ep, sim.position, sim.yaw))
         self.slots[b] = None
         self.pool.release(s.house)
-        return EpisodeOutcome(s.job, record, np.stack(s.positions), s.snapshot)
+        decisions = None if s.decisions is None else s.decisions.arrays(
+            s.job.key, ep.object_category, self.corner[b], self.cell)
+        return EpisodeOutcome(s.job, record, np.stack(s.positions), s.snapshot, decisions)
 
     # ------------------------------------------------------------------ frames
 

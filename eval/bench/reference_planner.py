@@ -86,6 +86,22 @@ def to_world(grid: GridSpec, rc) -> np.ndarray:
 
 def value_layers(obstacle, unknown, entities, pose, heading, params, grid, explore=None) -> dict:
     """The three layers and their product, entity by entity over the full map as the release does."""
+    c = grid.cell_size
+    near_unknown = np.zeros_like(unknown)
+    near_unknown[1:] |= unknown[:-1]
+    near_unknown[:-1] |= unknown[1:]
+    near_unknown[:, 1:] |= unknown[:, :-1]
+    near_unknown[:, :-1] |= unknown[:, 1:]
+    frontier = near_unknown & ~unknown & ~obstacle
+    d_obs = edt(obstacle, c)
+    layers = layers_from_distances(edt(frontier, c), d_obs, edt(unknown, c), entities, pose,
+                                   heading, params, grid, explore)
+    return {**layers, "d_obstacle": d_obs}
+
+
+def layers_from_distances(d_frontier, d_obstacle, d_unknown, entities, pose, heading, params,
+                          grid, explore=None) -> dict:
+    """``value_layers`` given the maps' distance transforms (metres, [H, W])."""
     p = _p(params)
     c = grid.cell_size
     xs, ys = cell_centers(grid)
@@ -103,13 +119,7 @@ def value_layers(obstacle, unknown, entities, pose, heading, params, grid, explo
         attraction += score[n] * eta * np.exp(-d2 / (2 * sigma**2))
     if explore is None:
         explore = 0.0 if np.any(valid & (score > 0)) else 1.0
-    near_unknown = np.zeros_like(unknown)
-    near_unknown[1:] |= unknown[:-1]
-    near_unknown[:-1] |= unknown[1:]
-    near_unknown[:, 1:] |= unknown[:, :-1]
-    near_unknown[:, :-1] |= unknown[:, 1:]
-    frontier = near_unknown & ~unknown & ~obstacle
-    d_f = np.minimum(edt(frontier, c), 1e4)
+    d_f = np.minimum(d_frontier, 1e4)
     reward = explore * p["explore_weight"] * np.exp(-(d_f**2) / (2 * p["explore_sigma"] ** 2))
     semantic = np.minimum(attraction + reward, 1.0)
     dtheta = wrap(np.arctan2(Y - pose[1], X - pose[0]) - heading)
@@ -117,19 +127,41 @@ def value_layers(obstacle, unknown, entities, pose, heading, params, grid, explo
     directional = np.exp(-(dtheta**2) / (2 * p["sigma_theta"] ** 2)) * (
         (np.abs(dtheta) <= np.pi / 2) & ~own_cell
     )
-    d_obs = edt(obstacle, c)
-    d_unk = edt(unknown, c)
     trav = np.minimum(
-        1 - np.exp(-p["k_obstacle"] * np.minimum(d_obs, 1e4)),
-        1 - np.exp(-p["k_unknown"] * np.minimum(d_unk, 1e4)),
+        1 - np.exp(-p["k_obstacle"] * np.minimum(d_obstacle, 1e4)),
+        1 - np.exp(-p["k_unknown"] * np.minimum(d_unknown, 1e4)),
     )
     return {
         "semantic": semantic,
         "directional": directional,
         "traversability": trav,
         "total": semantic * directional * trav,
-        "d_obstacle": d_obs,
     }
+
+
+def soft_goal_cost(row, params, temperature: float) -> float:
+    """``mvpnav_jax.soft_goal_cost`` of a tuning row (``eval.tune.decision_data.TuneRow``: its
+    live cells' centres, distances, bearings and costs, its entities) under ``params``, in numpy
+    and float64, entity by entity."""
+    p = _p(params)
+    e = row.entities
+    x, y = np.asarray(row.xy, np.float64).T
+    attraction = np.zeros(len(x))
+    for n in np.flatnonzero(e["valid"]):
+        sigma = max(p["sigma_extent"] * 0.5 * np.hypot(*e["extent"][n]), p["sigma_min"])
+        eta = p["eta_explored"] if e["explored"][n] else 1.0
+        d2 = (x - e["center"][n, 0]) ** 2 + (y - e["center"][n, 1]) ** 2
+        attraction += e["score"][n] * eta * np.exp(-d2 / (2 * sigma**2))
+    d_f = np.minimum(np.asarray(row.d_frontier, np.float64), 1e4)
+    reward = row.explore * p["explore_weight"] * np.exp(-(d_f**2) / (2 * p["explore_sigma"] ** 2))
+    dtheta = np.asarray(row.dtheta, np.float64)
+    directional = np.exp(-(dtheta**2) / (2 * p["sigma_theta"] ** 2)) * (np.abs(dtheta) <= np.pi / 2)
+    trav = np.minimum(1 - np.exp(-p["k_obstacle"] * np.minimum(row.d_obstacle, 1e4)),
+                      1 - np.exp(-p["k_unknown"] * np.minimum(row.d_unknown, 1e4)))
+    total = np.minimum(attraction + reward, 1.0) * directional * trav
+    t_max = max(total.max(), 1e-12)
+    w = np.exp((total - t_max) / (temperature * t_max))
+    return float(np.sum(w * row.cost) / np.sum(w))
 
 
 def hazard_speed(d_obstacle, params) -> np.ndarray:

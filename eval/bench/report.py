@@ -23,18 +23,19 @@ from eval.bench.stamp import describe
 
 __all__ = ["BENCHMARKS", "RESULT_FILES", "TABLES", "ReportError", "kernels_table", "sim_table",
            "perception_table", "eval_table", "scale_table", "memory_curve", "sweep_table",
-           "chat_table", "ray_table",
+           "chat_table", "ray_table", "tune_table",
            "result_path", "load", "render", "splice", "main"]
 
 BENCHMARKS = ("kernels", "sim", "perception", "eval", "scale", "scale-long", "sweep", "chat",
-              "ray")
+              "ray", "tune")
 # where each one's JSON lies in the results folder (the first found); scale-long is a long
 # bench scale run (--out bench-results/scale-long), drawn as scale's table
 RESULT_FILES = {"scale": ("scale/scale.json", "scale.json"),
                 "scale-long": ("scale-long/scale.json",),
                 "sweep": ("sweep/sweep.json", "sweep.json"),
                 "chat": ("chat/chat.json", "chat.json"),
-                "ray": ("ray/ray.json", "ray.json")}
+                "ray": ("ray/ray.json", "ray.json"),
+                "tune": ("tune/tune.json", "tune.json")}
 
 
 class ReportError(ValueError):
@@ -250,9 +251,27 @@ def ray_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def tune_table(result: dict) -> str:
+    """One optimisation step of ``mvpnav tune`` (value, gradient, Adam) against numpy with
+    central differences, per step over the same decisions."""
+    lines = ["| step over the decisions | seconds |", "|---|---|",
+             f"| jit + grad + Adam (compiled) | {result['step_s']:.3f} |",
+             f"| numpy objective, gradient by central differences (17 evaluations) | "
+             f"{result['reference_step_s']:.1f} |", "",
+             f"{result['decisions']} decisions (of {result['recorded']} recorded"
+             f"{', tiled' if result['recorded'] < result['decisions'] else ''}), "
+             f"{result['live_cells']:,} cells, padded to "
+             f"{sum(g['decisions'] * g['cells'] for g in result['groups']):,} in "
+             f"{len(result['groups'])} groups; median of {result['steps_timed']} steps; "
+             f"{result['reference_step_s'] / result['step_s']:.0f}x the reference (timed on "
+             f"{result['reference_sample']} decisions, scaled); compilation "
+             f"{result['compile_s']:.1f} s, preparing the decisions {result['prepare_s']:.1f} s."]
+    return "\n".join(lines)
+
+
 TABLES = {"kernels": kernels_table, "sim": sim_table, "perception": perception_table,
           "eval": eval_table, "scale": scale_table, "scale-long": scale_table,
-          "sweep": sweep_table, "chat": chat_table, "ray": ray_table}
+          "sweep": sweep_table, "chat": chat_table, "ray": ray_table, "tune": tune_table}
 
 
 # --- results ----------------------------------------------------------------------------------

@@ -171,6 +171,15 @@ def _parser() -> argparse.ArgumentParser:
     br.set_defaults(out=Path("bench-results/ray"), episodes=64)
     br.add_argument("--repeats", type=int, default=1,
                     help="passes over the four runs, alternating their order; medians reported")
+    bt = bench_sub.add_parser("tune", help="one mvpnav tune step over 1,000 recorded decisions "
+                              "against numpy with finite differences")
+    _run_args(bt)
+    bt.set_defaults(out=Path("bench-results/tune"), episodes=80)
+    bt.add_argument("--from-run", type=Path, default=None, metavar="DIR",
+                    help="the decisions of this run (run.record_decisions=true) instead of "
+                         "recording --episodes of them")
+    bt.add_argument("--decisions", type=int, default=1000, help="decisions per step")
+    bt.add_argument("--repeats", type=int, default=10, help="steps timed; the median is reported")
     rep = bench_sub.add_parser("report", help="the benchmarks' markdown tables from their JSON "
                                "results, printed or written between a file's bench markers")
     rep.add_argument("--results", type=Path, default=Path("bench-results"),
@@ -183,6 +192,47 @@ def _parser() -> argparse.ArgumentParser:
                               "<!-- /bench:NAME --> in FILE with NAME's table")
     written.add_argument("--check", type=Path, metavar="FILE",
                          help="exit 1, with a diff, when FILE's tables differ from --write's")
+
+    tn = sub.add_parser("tune", help="the value map's parameters tuned by gradient (optax) on "
+                        "recorded decisions, checked in closed loop on held-out houses")
+    tn.add_argument("--config", type=Path, default=None,
+                    help="YAML config to tune (default: the built-in defaults)")
+    tn.add_argument("--scenes", default="procedural:30",
+                    help="houses, shared out into train, validation and held out "
+                         "(default: %(default)s)")
+    tn.add_argument("--asset-db", type=Path, help="ProcTHOR asset database")
+    tn.add_argument("--episodes", type=int, default=120,
+                    help="episodes whose decisions are recorded (default: %(default)s)")
+    tn.add_argument("--check-episodes", type=int, default=None,
+                    help="episodes of the closed-loop check on the held-out houses (default: "
+                         "--episodes)")
+    tn.add_argument("--seed", type=int, default=None, help="the seed (houses' split, episodes)")
+    tn.add_argument("--steps", type=int, default=100, help="Adam steps (default: %(default)s)")
+    tn.add_argument("--learning-rate", type=float, default=0.05,
+                    help="Adam's step in the unconstrained space (default: %(default)s)")
+    tn.add_argument("--temperature", type=float, default=0.05,
+                    help="the soft goal's temperature, relative to each decision's best value "
+                         "(default: %(default)s)")
+    tn.add_argument("--from-run", type=Path, default=None, metavar="DIR0",
+                    help="learn from the decisions of this earlier run (mvpnav eval ... "
+                         "run.record_decisions=true) instead of collecting them")
+    tn.add_argument("--no-check", action="store_true", help="skip the closed-loop check")
+    tn.add_argument("--batch-size", type=int, help="episode slots simulated at once")
+    tn.add_argument("--ray", metavar="CLUSTER", help="run the episodes on Ray (as mvpnav eval)")
+    tn.add_argument("--ray-cpus-per-worker", type=int, metavar="N")
+    tn.add_argument("--out", type=Path, default=Path("runs/tune"), help="the tuning's folder")
+    tn.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+
+    dc = sub.add_parser("decisions", help="a run's recorded stage decisions")
+    dc_sub = dc.add_subparsers(dest="action", required=True)
+    ds = dc_sub.add_parser("show", help="list an episode's decisions and draw one, planned "
+                           "again from its record, with its value layers")
+    ds.add_argument("dir", type=Path, metavar="DIR", help="a run made with "
+                    "run.record_decisions=true")
+    ds.add_argument("key", metavar="KEY", help="the episode, scene/episode")
+    ds.add_argument("--stage", type=int, default=None, help="the stage to draw (default: first)")
+    ds.add_argument("--out", type=Path, default=None,
+                    help="the figure (default: DIR/decisions/KEY-stageK.png)")
 
     rp = sub.add_parser("replay", help="one recorded episode of a run again, as a video: what "
                         "the agent saw, its map, the stage's value map")
@@ -288,8 +338,16 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "replay":
         _agent_process()
         return _replay(args)
-    if args.command in ("eval", "ablate", "sweep") or (args.command == "bench"
-                                                      and args.target in ("eval", "chat", "ray")):
+    if args.command == "tune":
+        _agent_process()
+        return _tune(args)
+    if args.command == "decisions":
+        from eval.run.decision_commands import show as show_decisions
+
+        show_decisions(args.dir, args.key, args.stage, args.out)
+        return 0
+    if args.command in ("eval", "ablate", "sweep") or (
+            args.command == "bench" and args.target in ("eval", "chat", "ray", "tune")):
         _agent_process()
         cfg = _load_run_config(args)
         if args.command == "sweep":
@@ -310,6 +368,11 @@ def _run(args: argparse.Namespace) -> int:
 
             only = args.only.split(",") if args.only else None
             print(run_ablations(cfg, args.ablations, only, resume=args.resume))
+        elif args.target == "tune":
+            from eval.bench.tune import run as bench_tune
+
+            bench_tune(cfg, from_run=args.from_run, decisions=args.decisions,
+                       repeats=args.repeats, out=args.out)
         elif args.target == "ray":
             from eval.bench.ray_cluster import run as bench_ray
 
@@ -367,6 +430,31 @@ def _run(args: argparse.Namespace) -> int:
             sc.generate(args.n, args.seed, args.out, args.glb)
         else:
             sc.convert(args.scenes, args.asset_db, args.out, args.glb)
+    return 0
+
+
+def _tune(args: argparse.Namespace) -> int:
+    """``mvpnav tune``: the tuning, then its check's table and where the results are."""
+    from eval.tune.command import run_tune
+
+    out = args.out
+    args.out, args.episodes_file = None, None
+    cfg = _load_run_config(args)
+    result = run_tune(cfg, out=out, steps=args.steps, from_run=args.from_run,
+                      check_episodes=args.check_episodes, learning_rate=args.learning_rate,
+                      temperature=args.temperature, check=not args.no_check)
+    before, after = result["params_before"], result["params_after"]
+    print(f"{result['decisions']['train']} training and {result['decisions']['validation']} "
+          f"validation decisions; validation loss {result['validation_loss'][0]:.4f} -> "
+          f"{result['validation_loss'][result['best_step']]:.4f} (step {result['best_step']} "
+          f"of {args.steps}); a step takes {result['step_s']:.3f} s")
+    for name in before:
+        print(f"  {name:15s} {before[name]:9.4f} -> {after[name]:9.4f}")
+    check = result.get("check")
+    if check and "table" in check:
+        print(f"\nClosed loop on {len(check['houses'])} held-out houses:\n{check['table']}\n"
+              f"{check['helps']}")
+    print(f"tuned config: {out / 'tuned.yaml'}; details: {out / 'tune.json'}, {out / 'tune.png'}")
     return 0
 
 

@@ -237,6 +237,8 @@ class RunConfig:
       ray_ship_data: send ``scenes`` and ``asset_db`` to every Ray worker through the object
         store (``eval.run.ray_data``); without it they are sent only to the nodes that lack
         them.
+      record_decisions: keep every stage decision of every episode in ``out/decisions/``
+        (``eval.agent.decision_records``), what ``mvpnav tune`` learns from.
     """
 
     scenes: str = "procedural"
@@ -253,12 +255,13 @@ class RunConfig:
     ray: str | None = None
     ray_cpus_per_worker: int | None = None
     ray_ship_data: bool = False
+    record_decisions: bool = False
 
 
 # run keys that change how a run is carried out or where it is written, not its records
 # (left out of a run's fingerprint, so a resume may change them)
 RUN_KEYS_BESIDE_RESULTS = ("out", "batch_size", "checkpoint_every", "prefetch", "videos", "ray",
-                           "ray_cpus_per_worker", "ray_ship_data")
+                           "ray_cpus_per_worker", "ray_ship_data", "record_decisions")
 
 
 def parse_ray(value: str) -> tuple[str, int | None]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Sequence
 
 from eval.run.config import EvalConfig, protocol_of
 from eval.run.episode_feed import LOAD_ERRORS, plan_sampled
@@ -19,19 +20,28 @@ from eval.world.scene_catalog import open_catalog
 __all__ = ["generate"]
 
 
-def generate(cfg: EvalConfig, out: Path, stream=sys.stderr) -> Path:
+def generate(cfg: EvalConfig, out: Path, stream=sys.stderr,
+             houses: Sequence[str] | None = None) -> Path:
     """Sample ``cfg``'s episodes house by house and write them to ``out``; returns the path.
+    ``houses``: only these of ``run.scenes``' houses (``mvpnav tune``'s split), the episodes
+    spread over them.
 
     Raises:
-      ValueError: no episode could be sampled.
+      ValueError: no episode could be sampled, or a house of ``houses`` is not in the scenes.
     """
     run, proto = cfg.run, protocol_of(cfg)
     catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
                            seed=run.seed)
+    names = catalog.names()
+    if houses is not None:
+        unknown = sorted(set(houses) - set(names))
+        if unknown:
+            raise ValueError(f"house {unknown[0]!r} is not one of --scenes {run.scenes!r}")
+        names = [n for n in names if n in set(houses)]
     episodes, goals = [], []
-    for plan in plan_sampled(catalog.names(), run.episodes):
+    for plan in plan_sampled(names, run.episodes):
         try:
-            scene = catalog.load(plan.index)
+            scene = catalog.load(catalog.index(plan.name))
             eps = sample_episodes(scene, plan.count, run.seed, min_geodesic=proto.min_geodesic,
                                   max_geodesic=proto.max_geodesic,
                                   view_point_radius=proto.view_point_radius)

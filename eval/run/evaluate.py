@@ -184,7 +184,7 @@ def _local_scheduler(cfg: EvalConfig, catalog, plans, files: RunFiles, keys, sam
     feed = EpisodeFeed(catalog, plans, agent.pool, run.seed, protocol_of(cfg),
                        prefetch=run.prefetch)
     scheduler = Scheduler(agent, feed, files, checkpoint_every=run.checkpoint_every,
-                          sample=sample, keys=keys)
+                          sample=sample, keys=keys, record_decisions=run.record_decisions)
 
     def after():
         return backend_notes(geometry, segmentation, reasoner), agent_stats(agent, catalog,

@@ -120,7 +120,7 @@ class EvalWorker:
         enable_compilation_cache()
         self.cpus = cpus
         self._agent = None  # (agent_key, agent, catalog, reasoner, notes)
-        self._feed, self._sample = None, set()
+        self._feed, self._sample, self._decisions = None, set(), False
         self._first_step: float | None = None
 
     def pid(self) -> int:
@@ -171,6 +171,7 @@ class EvalWorker:
 
             feed = PointFeed(feed, list(recipe.points))
         self._feed, self._sample = feed, set(recipe.sample)
+        self._decisions = run.record_decisions
         return notes
 
     def advance(self, units: Sequence[tuple], more: bool, budget_s: float = ADVANCE_S) -> dict:
@@ -180,7 +181,8 @@ class EvalWorker:
         nothing is queued).
 
         Returns:
-          {"records": [(record, sample arrays or None)], "idle": no job left,
+          {"records": [(record, sample arrays or None, decision records or None)], "idle": no
+           job left,
            "first_step": time.time() of the worker's first step, "worker": its pid}
         """
         from eval.run.scheduler import job_key, sample_arrays, tagged
@@ -195,16 +197,19 @@ class EvalWorker:
                 job = feed.next()
                 if job is None:
                     break
-                agent.start(slot, job, snapshot=job_key(job) in sample)
-            out += [(e, None) for e in feed.take_errors()]
+                agent.start(slot, job, snapshot=job_key(job) in sample,
+                            decisions=self._decisions)
+            out += [(e, None, None) for e in feed.take_errors()]
             if not agent.busy and feed.exhausted:
                 idle = True
                 break
             if more and feed.exhausted and agent.free_slots():
                 break
             for outcome in agent.step():
-                kept = job_key(outcome.job) in sample and outcome.record["error"] is None
-                out.append((tagged(outcome), sample_arrays(outcome) if kept else None))
+                ok = outcome.record["error"] is None
+                kept = ok and job_key(outcome.job) in sample
+                out.append((tagged(outcome), sample_arrays(outcome) if kept else None,
+                            outcome.decisions if ok else None))
             if self._first_step is None:
                 self._first_step = time.time()
             if out and time.monotonic() - started >= budget_s:
@@ -531,7 +536,7 @@ class RayScheduler(RecordBook):
         if out["first_step"] is not None:
             self.first_step = min(self.first_step or out["first_step"], out["first_step"])
         records = []
-        for record, arrays in out["records"]:
+        for record, arrays, decisions in out["records"]:
             if record["episode_id"] == "-":
                 scene = _scene_key(record)
                 gone = {self._key(record.get("point"), record["scene_id"], e)
@@ -550,6 +555,8 @@ class RayScheduler(RecordBook):
                     continue
                 if arrays is not None:
                     self.files.save_sample_arrays(key, arrays)
+                if decisions:
+                    self.files.save_decisions(key, decisions)
             records.append(record)
         units[:] = [u for u in units if u.keys]
         self._write_all(records)

@@ -32,6 +32,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from eval.agent import BatchAgent, EpisodeOutcome
+from eval.agent.decision_records import save_decisions
 
 __all__ = ["episode_seed", "job_key", "record_key", "RunFiles", "RecordBook", "Scheduler",
            "ResumeError", "sample_arrays", "tagged", "CtrlC"]
@@ -68,7 +69,7 @@ def _scene_key(record: dict) -> str:
 
 
 class RunFiles:
-    """A run's folder: ``episodes.jsonl``, ``checkpoints/`` and ``samples/``.
+    """A run's folder: ``episodes.jsonl``, ``checkpoints/``, ``samples/`` and ``decisions/``.
 
     Args:
       out: the folder (created).
@@ -81,6 +82,7 @@ class RunFiles:
         self.out.mkdir(parents=True, exist_ok=True)
         self.records_path = self.out / records
         self.samples = self.out / "samples"
+        self.decisions = self.out / "decisions"
         self.fingerprint = hashlib.sha256(fingerprint.encode()).hexdigest()[:16]
         self._manager = None
 
@@ -120,6 +122,12 @@ class RunFiles:
         """A sample's arrays (``sample_arrays``) under ``key``."""
         self.samples.mkdir(exist_ok=True)
         np.savez_compressed(self.sample_path(key), **arrays)
+
+    def save_decisions(self, key: str, arrays: dict) -> None:
+        """Episode ``key``'s decision records (``EpisodeOutcome.decisions``) in ``decisions/``:
+        written before its record, so a record of a run that records them has its file."""
+        if arrays:
+            save_decisions(self.decisions, {**arrays, "key": np.str_(key)})
 
     def sample_path(self, key: str) -> Path:
         """Where the sample of episode ``key`` goes."""
@@ -275,16 +283,19 @@ class Scheduler(RecordBook):
         its groups one after another, each on its own agent and feed, into one folder); default
         ``feed.keys``.
       checkpoint_every, sample, on_record: as ``RecordBook``'s.
+      record_decisions: keep every episode's stage decisions in ``decisions/``
+        (``eval.agent.decision_records``).
     """
 
     def __init__(self, agent: BatchAgent, feed, files: RunFiles, *,
                  checkpoint_every: int = 10, sample: Sequence[str] = (),
                  on_record: Callable[[dict], None] | None = None,
-                 keys: Sequence[str] | None = None):
+                 keys: Sequence[str] | None = None, record_decisions: bool = False):
         super().__init__(files, list(feed.keys if keys is None else keys),
                          checkpoint_every=checkpoint_every, sample=sample, on_record=on_record,
                          done=feed.done, recorded=feed.recorded)
         self.agent, self.feed = agent, feed
+        self.record_decisions = record_decisions
 
     def run(self) -> None:
         """Run every unfinished job. Ctrl-C checkpoints and re-raises, leaving a resumable
@@ -297,7 +308,8 @@ class Scheduler(RecordBook):
                     job = self.feed.next()
                     if job is None:
                         break
-                    self.agent.start(slot, job, snapshot=job_key(job) in self.sample)
+                    self.agent.start(slot, job, snapshot=job_key(job) in self.sample,
+                                     decisions=self.record_decisions)
                 self._write_all(self.feed.take_errors())
                 if not self.agent.busy and self.feed.exhausted:
                     break
@@ -305,8 +317,12 @@ class Scheduler(RecordBook):
                 if self.first_step is None:
                     self.first_step = time.time()
                 for outcome in outcomes:
-                    if job_key(outcome.job) in self.sample and outcome.record["error"] is None:
+                    if outcome.record["error"] is not None:
+                        continue
+                    if job_key(outcome.job) in self.sample:
                         self.files.save_sample(outcome)
+                    if outcome.decisions:
+                        self.files.save_decisions(job_key(outcome.job), outcome.decisions)
                 self._write_all([tagged(o) for o in outcomes])
         except KeyboardInterrupt:
             self.checkpoint()

@@ -264,7 +264,7 @@ class GroupRunner:
                                 protocol_of(self.cfg), prefetch=run.prefetch)
             feed = PointFeed(inner, points, self.errors)
             scheduler = Scheduler(agent, feed, self.files, checkpoint_every=run.checkpoint_every,
-                                  keys=self.keys)
+                                  keys=self.keys, record_decisions=run.record_decisions)
             done = feed.done
         else:
             from eval.run.ray_executor import RayScheduler, WorkerRecipe, ray_pool

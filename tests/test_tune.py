@@ -1,0 +1,173 @@
+"""Decision records and ``mvpnav tune``: every record of a run has its decisions, each plans again
+to the g_mid it recorded; the tuning objective equals a numpy reference on them and its gradient
+finite differences; the command writes a loadable tuned config and its closed-loop check."""
+import json
+import math
+from collections import Counter
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mvpnav_jax as mj
+from eval.agent.decision_records import decisions_path, load_decisions
+from eval.bench import reference_planner as ref
+from eval.run.config import load_config, planner_params
+from eval.run.evaluate import run_eval
+from eval.tune.decision_data import (prepare_episode, run_decisions, stack_rows,
+                                     stacked_order)
+from eval.world.scene_catalog import open_catalog
+
+from .conftest import QUICK
+
+# three houses, six episodes of up to 90 steps: a few decisions each
+DECIDE = [q for q in QUICK if not q.startswith(("run.num_scenes", "run.episodes",
+                                                 "protocol.max_steps"))] + [
+    "run.num_scenes=3", "run.episodes=6", "protocol.max_steps=90", "run.record_decisions=true"]
+
+
+@pytest.fixture(scope="module")
+def decided(tmp_path_factory):
+    out = tmp_path_factory.mktemp("decided")
+    cfg = load_config(None, DECIDE + [f"run.out={out}"])
+    run_eval(cfg, progress=False)
+    return out, cfg
+
+
+@pytest.fixture(scope="module")
+def rows(decided):
+    out, cfg = decided
+    catalog = open_catalog(cfg.run.scenes, num_scenes=cfg.run.num_scenes, seed=cfg.run.seed)
+    found, missing = run_decisions(out)
+    assert found and not missing
+    rows, skipped = [], Counter()
+    for record, path in found:
+        scene = catalog.load(catalog.index(record["scene_id"]))
+        rows += prepare_episode(load_decisions(path), scene, record["scene_id"], 1.0, skipped)
+    assert len(rows) >= 6
+    return rows, cfg, catalog, found
+
+
+def test_every_record_has_its_decisions_and_each_plans_again_to_its_g_mid(decided):
+    out, _ = decided
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert records and all(r["error"] is None for r in records)
+    plan = jax.jit(mj.plan_stage, static_argnums=6)
+    planned = 0
+    for r in records:
+        key = f"{r['scene_id']}/{r['episode_id']}"
+        dec = load_decisions(decisions_path(out / "decisions", key))
+        assert dec.key == key and dec.object_category == r["object_category"]
+        a = dec.arrays
+        assert len(dec) == len(r["stage_starts"]) and list(a["step"]) == r["stage_starts"]
+        assert np.all(np.diff(a["stage"]) >= 0)
+        for k in range(len(dec)):
+            s = dec.stage(k)
+            again = plan(s.obstacle, s.unknown, s.entities, s.pose, s.heading, s.params, s.grid,
+                         s.explore, s.goal, s.use_goal)
+            np.testing.assert_allclose(np.asarray(again.goal), a["g_mid"][k], atol=1e-5)
+            assert bool(again.has_goal) == bool(a["has_goal"][k])
+            planned += 1
+    assert planned >= 10
+
+
+def test_the_objective_equals_numpy_and_the_argmax_is_the_recorded_g_mid(rows):
+    rows_, cfg, catalog, found = rows
+    base = planner_params(cfg)
+    groups = stack_rows(rows_)
+    soft, hard = [], []
+    for cells in groups:
+        s, h = mj.decision_costs(base, cells, 0.05)
+        soft += list(np.asarray(s))
+        hard += list(np.asarray(h))
+    order = stacked_order(rows_)
+    # the live cells' values pick the cell the planner picked on the whole map
+    np.testing.assert_allclose(hard, [r.chosen_cost for r in order], rtol=1e-6)
+    for r, s in zip(order, soft):  # numpy, float64, entity by entity
+        assert s == pytest.approx(ref.soft_goal_cost(r, base, 0.05), rel=1e-3, abs=1e-6)
+    assert min(soft) >= -0.05 and max(soft) > 0.0  # detours, a cell's rounding aside
+    assert {len(g.entities.valid[0]) for g in groups} <= {4, 8, 16, 32}
+
+
+def test_the_gradient_matches_finite_differences(rows):
+    rows_, cfg, _, _ = rows
+    base = planner_params(cfg)
+    groups = stack_rows(rows_)
+    u = mj.unconstrain_params(base)
+    loss = jax.jit(lambda v: mj.tuning_loss(v, base, groups, 0.05))
+    grad = jax.jit(jax.grad(lambda v: mj.tuning_loss(v, base, groups, 0.05)))(u)
+    assert mj.constrain_params(u, base).k_obstacle == pytest.approx(float(base.k_obstacle),
+                                                                    rel=1e-5)
+    checked = 0
+    for name in mj.TUNED:
+        eps = 1e-3  # the traversability layer's min() has kinks: small steps
+        up, down = dict(u), dict(u)
+        up[name] = u[name] + eps
+        down[name] = u[name] - eps
+        fd = (float(loss(up)) - float(loss(down))) / (2 * eps)
+        g = float(grad[name])
+        if abs(fd) < 1e-5 and abs(g) < 1e-5:
+            continue  # a parameter these decisions do not feel
+        assert g == pytest.approx(fd, rel=0.1, abs=1e-4), name
+        checked += 1
+    assert checked >= 6
+
+
+def test_parameters_outside_the_bounds_are_an_error_naming_them():
+    with pytest.raises(ValueError, match="eta_explored = 2"):
+        mj.unconstrain_params(mj.PlannerParams(eta_explored=2.0))
+    u = {n: jnp.float32(v) for n, v in zip(mj.TUNED, (-50.0, 50.0, 0, 0, 0, 0, 0, 0))}
+    p = mj.constrain_params(u, mj.PlannerParams())
+    assert float(p.sigma_theta) == pytest.approx(mj.TUNING_BOUNDS["sigma_theta"][0], rel=1e-4)
+    assert float(p.k_obstacle) == pytest.approx(mj.TUNING_BOUNDS["k_obstacle"][1], rel=1e-4)
+    lo, hi = mj.TUNING_BOUNDS["sigma_min"]
+    assert float(p.sigma_min) == pytest.approx(math.sqrt(lo * hi), rel=1e-4)  # the middle
+
+
+def test_mvpnav_tune_writes_a_loadable_config_and_checks_it_on_held_out_houses(decided, tmp_path,
+                                                                               capsys):
+    from eval.run import cli
+
+    run_dir, _ = decided
+    out = tmp_path / "tune"
+    rc = cli.main(["tune", "--from-run", str(run_dir), "--scenes", "procedural:5", "--steps",
+                   "3", "--check-episodes", "2", "--out", str(out), *[
+                       q for q in DECIDE if not q.startswith(("run.", "agent.trajectory"))]])
+    assert rc == 0, capsys.readouterr().err[-2000:]
+    result = json.loads((out / "tune.json").read_text())
+    assert len(result["loss"]) == 3 and len(result["validation_loss"]) == 4
+    assert result["houses"]["held_out"] == ["procedural_3", "procedural_4"]
+    assert set(result["houses"]["train"] + result["houses"]["validation"]) == {
+        "procedural_0", "procedural_1", "procedural_2"}
+    assert "privileged" in result["objective"]["note"]
+    tuned = load_config(out / "tuned.yaml")
+    after = result["params_after"]
+    assert tuned.planner.sigma_theta_deg == pytest.approx(math.degrees(after["sigma_theta"]),
+                                                          rel=1e-5)
+    assert tuned.planner.k_unknown == pytest.approx(after["k_unknown"], rel=1e-5)
+    check = result["check"]
+    assert set(check["runs"]) == {"paper defaults", "tuned"} and check["episodes"] == 2
+    assert check["tuned_minus_given"]["spl"]["n"] == 2
+    for folder in ("default", "tuned"):
+        records = (out / "check" / folder / "episodes.jsonl").read_text().splitlines()
+        assert {json.loads(r)["scene_id"] for r in records} <= {"procedural_3", "procedural_4"}
+    assert (out / "tune.png").stat().st_size > 0 and "ΔSPL" in (out / "check.md").read_text()
+    assert "validation loss" in capsys.readouterr().out
+
+
+def test_decisions_show_lists_an_episode_and_draws_a_decision_planned_again(decided, tmp_path,
+                                                                           capsys):
+    from eval.run import cli
+
+    run_dir, _ = decided
+    record = json.loads((run_dir / "episodes.jsonl").read_text().splitlines()[0])
+    key = f"{record['scene_id']}/{record['episode_id']}"
+    figure = tmp_path / "stage.png"
+    assert cli.main(["decisions", "show", str(run_dir), key, "--out", str(figure)]) == 0
+    out = capsys.readouterr().out
+    count = len(record["stage_starts"])
+    assert f"{key}: goal {record['object_category']}, {count} decisions" in out
+    assert "g_mid equals the recorded one" in out and figure.stat().st_size > 10_000
+    assert cli.main(["decisions", "show", str(run_dir), "nowhere/0"]) == 2
+    assert "no decisions of episode 'nowhere/0'" in capsys.readouterr().err
