@@ -37,9 +37,9 @@ def test_slots_refill_and_results_do_not_depend_on_batch_size(sequential, tmp_pa
     starts = []
     original = BatchAgent.start
 
-    def start(self, slot, job, snapshot=False):
+    def start(self, slot, job, snapshot=False, decisions=False):
         starts.append((slot, job.key))
-        return original(self, slot, job, snapshot)
+        return original(self, slot, job, snapshot, decisions)
 
     monkeypatch.setattr(BatchAgent, "start", start)
     monkeypatch.chdir(tmp_path.parent)

@@ -290,7 +290,7 @@ class BatchAgent:
             self._failed.append(EpisodeOutcome(job, self._error_record(job, s, "start", error),
                                                np.zeros((0, 2), np.float32)))
 
-    def _start(self, slot: int, job: EpisodeJob, snapshot: bool, decisions: bool) -> None:
+    def _start(self, slot: int, job: EpisodeJob, snapshot: bool, decisions: bool = False) -> None:
         ep = job.episode
         params = self._params_of(job)
         house = self.pool.acquire(ep.scene_id, job.load_scene)
