@@ -166,14 +166,13 @@ def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_run: Path | N
         train, val = sorted(order[nval:]), sorted(order[:nval])
         held = sorted(set(names) - set(used))
     t = time.perf_counter()
-    skipped = Counter()
+    every, skipped = _rows(decisions_dir, catalog, set(train + val), radius, stream)
     rows = {}
     for part, houses in (("train", train), ("validation", val)):
-        rows[part], why = _rows(decisions_dir, catalog, set(houses), radius, stream)
-        skipped.update(why)
+        rows[part] = [r for r in every if r.scene_id in set(houses)]
         if not rows[part]:
             raise ValueError(f"no usable decision on the {part} houses {houses} in "
-                             f"{decisions_dir} (left out: {dict(why) or 'none recorded'})")
+                             f"{decisions_dir} (left out: {dict(skipped) or 'none recorded'})")
     timings["prepare_s"] = time.perf_counter() - t
     base = planner_params(cfg)
     train_cells, val_cells = stack_rows(rows["train"]), stack_rows(rows["validation"])

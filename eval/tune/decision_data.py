@@ -1,4 +1,4 @@
-"""A run's decision records as the tuning objective's inputs (``mvpnav_jax.DecisionBatch``).
+"""A run's decision records as the tuning objective's inputs (``mvpnav_jax.DecisionCells``).
 
 Each decision whose midterm goal came from the value map's argmax (not an approach point or a
 kept goal, and with a goal at all) becomes one row: the distance transforms of its maps (the
