@@ -1,4 +1,4 @@
-"""First-order upwind Eikonal solver: Gauss-Seidel fast sweeping along grid diagonals.
+"""First-order upwind Eikonal solver by Gauss-Seidel fast sweeping, with two sweep methods.
 
 Solves ``|grad T| * speed = 1`` with ``T = 0`` on the sources, by the Godunov upwind update
 
@@ -8,21 +8,38 @@ Solves ``|grad T| * speed = 1`` with ``T = 0`` on the sources, by the Godunov up
 
 the same discretisation as first-order Fast Marching (scikit-fmm ``order=1``), so both converge to
 the same discrete solution. Sweeps follow Detrixhe, Gibou and Min (J. Comput. Phys. 2013): the cells
-of one anti-diagonal ``i + j = d`` do not depend on each other, so a sweep is one ``lax.scan`` over
-the ``H + W - 1`` anti-diagonals of a skewed copy of the grid, each step updating a whole diagonal.
-Four sweep orders (anti-diagonals ascending and descending, on the grid and its mirror image) make
-one iteration; iterations repeat until one more update would change no cell by more than ``tol``.
+of one diagonal do not depend on each other, so one step updates a whole diagonal, in four orders
+(anti-diagonals ``i + j`` ascending and descending, diagonals ``i - j`` ascending and descending).
+
+Two methods reach the same fixed point (``_eikonal_grid`` and ``_eikonal_strips``):
+
+- the grid method sweeps every diagonal of the grid, one wide step each: its cost is the grid's,
+  about ``4 (H + W) H`` cell updates per iteration, whatever is reachable;
+- the strip method sweeps strips of rows, only over the cells that may still change: its cost
+  follows the reachable cells, about ``(cells in the traversable rows' span) x sweeps``, but each step
+  is narrow.
+
+One map at a time (``jit``, ``lax.map``) the solver picks by the traversable share of the grid: the
+strip method below ``OPEN_SHARE`` (a fully known house: its floor is 10% to 50% of the grid), the grid
+method above (an agent's map, where unknown cells count as free). Under ``vmap`` it always takes the
+grid method, whose steps batch in lockstep, instead of running both branches of the choice.
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+from jax.custom_batching import custom_vmap
 
-# Stand-in for +inf inside the solver: keeps a - b finite where both neighbours are unreached.
-_BIG = np.float32(1e10)
+from ._eikonal_grid import solve_grid
+from ._eikonal_strips import solve_strips
+from ._eikonal_update import BIG
+
+# Traversable share of the grid above which the grid method is faster (measured on this project's
+# 480x480 maps, docs/benchmarks.md "Kernels").
+OPEN_SHARE = 0.5
 
 
 class EikonalResult(NamedTuple):
@@ -30,70 +47,51 @@ class EikonalResult(NamedTuple):
 
     distance: jnp.ndarray  # [H, W] travel time, +inf where unreachable
     iterations: jnp.ndarray  # i32[] iterations run (four sweeps each)
-    residual: jnp.ndarray  # f32[] largest change one more update would make
+    residual: jnp.ndarray  # f32[] largest change the last check found (<= tol when converged)
 
 
-def _skew(x: jnp.ndarray, pad) -> jnp.ndarray:
-    """``[H, W]`` to its ``[H+W-1, H]`` anti-diagonal layout: ``out[d, i] = x[i, d - i]``.
-
-    A shear by reshaping, no gather: with every row padded to ``W + H`` and the whole read back
-    with rows of ``W + H - 1``, element ``(i, j)`` lands in column ``i + j``. Cells off the grid
-    (``d - i`` outside ``[0, W)``) read ``pad``.
-    """
-    h, w = x.shape
-    padded = jnp.pad(x, ((0, 0), (0, h)), constant_values=pad).reshape(-1)
-    return padded[: h * (w + h - 1)].reshape(h, w + h - 1).T
+METHODS = ("auto", "grid", "strips")
 
 
-def _unskew(s: jnp.ndarray, w: int) -> jnp.ndarray:
-    """Inverse of :func:`_skew`: ``[H+W-1, H]`` back to ``[H, W]``."""
-    d, h = s.shape
-    flat = jnp.pad(s.T.reshape(-1), (0, h))
-    return flat.reshape(h, d + 1)[:, :w]
+@functools.lru_cache(maxsize=None)
+def _solver(tol: float, max_iters: int, method: str):
+    """``(cost, field) -> (field, iterations, residual)`` by ``method``, batched as described in the
+    module docstring."""
+    if method == "grid":
+        return lambda cost, field: solve_grid(cost, field, tol, max_iters)
+    if method == "strips":
+        return lambda cost, field: solve_strips(cost, field, tol, max_iters)
+
+    @custom_vmap
+    def solve(cost, field):
+        open_grid = jnp.mean(cost < BIG) > OPEN_SHARE
+        return jax.lax.cond(open_grid,
+                            lambda: solve_grid(cost, field, tol, max_iters),
+                            lambda: solve_strips(cost, field, tol, max_iters))
+
+    @solve.def_vmap
+    def _batched(axis_size, in_batched, cost, field):
+        cost, field = (x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                       for x, batched in zip((cost, field), in_batched))
+        out = jax.vmap(lambda c, f: solve_grid(c, f, tol, max_iters))(cost, field)
+        return out, (True, True, True)
+
+    return solve
 
 
-def _godunov(a: jnp.ndarray, b: jnp.ndarray, f: jnp.ndarray) -> jnp.ndarray:
-    diff = a - b
-    disc = 2.0 * f * f - diff * diff
-    two_sided = 0.5 * (a + b + jnp.sqrt(jnp.maximum(disc, 0.0)))
-    return jnp.where(jnp.abs(diff) >= f, jnp.minimum(a, b) + f, two_sided)
-
-
-def _update_residual(u: jnp.ndarray, cost: jnp.ndarray) -> jnp.ndarray:
-    """``f32[]``: the largest decrease one more update of every cell at once would make.
-
-    Zero exactly when ``u`` is a fixed point of the update, which is when a further Gauss-Seidel
-    iteration would change nothing; far cheaper than running that iteration to find out.
-    """
-    p = jnp.pad(u, 1, constant_values=_BIG)
-    a = jnp.minimum(p[:-2, 1:-1], p[2:, 1:-1])
-    b = jnp.minimum(p[1:-1, :-2], p[1:-1, 2:])
-    new = jnp.minimum(u, _godunov(a, b, cost))
-    return jnp.max(jnp.where(new < _BIG * 0.5, u - new, 0.0))
-
-
-def _sweep(s: jnp.ndarray, cost: jnp.ndarray, reverse: bool) -> jnp.ndarray:
-    """One Gauss-Seidel sweep over the rows (anti-diagonals) of a skewed field ``s f32[D, H]``."""
-    big_row = jnp.full((1, s.shape[1]), _BIG, s.dtype)
-    prev_rows = jnp.concatenate([big_row, s[:-1]], axis=0)  # s[d-1]
-    next_rows = jnp.concatenate([s[1:], big_row], axis=0)  # s[d+1]
-    far_rows = prev_rows if reverse else next_rows  # the old neighbour diagonal
-    big = jnp.full((1,), _BIG, s.dtype)
-
-    def step(fresh, xs):
-        old, far, f = xs
-        # In diagonal d the neighbours of cell i are (i-1) and (i) on one adjacent diagonal and
-        # (i) and (i+1) on the other; which side is "fresh" depends on the direction.
-        lo, hi = (far, fresh) if reverse else (fresh, far)
-        # lo = diagonal d-1, hi = diagonal d+1.
-        a = jnp.minimum(jnp.concatenate([big, lo[:-1]]), jnp.concatenate([hi[1:], big]))
-        b = jnp.minimum(lo, hi)
-        new = jnp.minimum(old, _godunov(a, b, f))
-        return new, new
-
-    init = big_row[0]
-    _, out = jax.lax.scan(step, init, (s, far_rows, cost), reverse=reverse)
-    return out
+def sweep_inputs(traversable, sources, cell_size, speed) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """``(cost, field)`` both methods start from: ``f32[H, W]`` cost per cell (cell size over speed,
+    ``BIG`` on blocked cells and sources) and ``f32[H, W]`` field (0 on sources, ``BIG`` elsewhere)."""
+    c = jnp.asarray(cell_size, jnp.float32)
+    if speed is None:
+        cost = jnp.where(traversable, c, BIG)
+    else:
+        speed = jnp.asarray(speed, jnp.float32)
+        ok = traversable & (speed > 0)
+        cost = jnp.where(ok, c / jnp.where(ok, speed, 1.0), BIG)
+    # Cost BIG freezes a cell: sources keep 0 (the front leaves them), blocked cells stay unreached.
+    cost = jnp.where(sources, BIG, cost)
+    return cost, jnp.where(sources, 0.0, BIG).astype(jnp.float32)
 
 
 def eikonal_solve(
@@ -104,6 +102,7 @@ def eikonal_solve(
     *,
     tol: float = 1e-5,
     max_iters: int = 64,
+    method: str = "auto",
 ) -> EikonalResult:
     """Travel time from ``sources`` over ``traversable`` cells, with convergence diagnostics.
 
@@ -116,6 +115,9 @@ def eikonal_solve(
         not traversable). ``None`` means 1 everywhere, so the result is a geodesic distance in metres.
       tol: stop when one more update would change no cell by more than this (the result's units).
       max_iters: bound on iterations (four sweeps each).
+      method: ``"grid"``, ``"strips"`` or ``"auto"`` (see the module docstring); static. A caller
+        whose maps are always open (the planner's, where unknown counts as free) names ``"grid"``
+        and compiles one method instead of both.
 
     Returns:
       :class:`EikonalResult`; ``distance`` is ``f32[H, W]``, 0 on sources, ``+inf`` where unreachable
@@ -128,41 +130,10 @@ def eikonal_solve(
             f"eikonal: traversable {traversable.shape} and sources {sources.shape} must be the "
             "same 2-D shape"
         )
-    h, w = traversable.shape
-    c = jnp.asarray(cell_size, jnp.float32)
-    if speed is None:
-        cost = jnp.where(traversable, c, _BIG)
-    else:
-        speed = jnp.asarray(speed, jnp.float32)
-        ok = traversable & (speed > 0)
-        cost = jnp.where(ok, c / jnp.where(ok, speed, 1.0), _BIG)
-    # Sources keep 0: a zero-cost update can never lower them, and cost _BIG keeps them fixed.
-    cost = jnp.where(sources, _BIG, cost)
-    field = jnp.where(sources, 0.0, _BIG).astype(jnp.float32)
-
-    costs = (_skew(cost, _BIG), _skew(cost[:, ::-1], _BIG))
-
-    def iteration(u):
-        s = _sweep(_skew(u, _BIG), costs[0], reverse=False)
-        s = _sweep(s, costs[0], reverse=True)
-        m = _sweep(_skew(_unskew(s, w)[:, ::-1], _BIG), costs[1], reverse=False)
-        m = _sweep(m, costs[1], reverse=True)
-        return _unskew(m, w)[:, ::-1]
-
-    def cond(carry):
-        _, it, res = carry
-        return (it < max_iters) & (res > tol)
-
-    def body(carry):
-        u, it, _ = carry
-        new = iteration(u)
-        return new, it + 1, _update_residual(new, cost)
-
-    u, iters, res = jax.lax.while_loop(
-        cond, body, (field, jnp.int32(0), jnp.float32(jnp.inf))
-    )
-    dist = jnp.where(u >= _BIG * 0.5, jnp.inf, u)
-    return EikonalResult(dist, iters, res)
+    if method not in METHODS:
+        raise ValueError(f"eikonal: method {method!r} is not one of {', '.join(METHODS)}")
+    u, iters, res = _solver(float(tol), int(max_iters), method)(*sweep_inputs(traversable, sources, cell_size, speed))
+    return EikonalResult(jnp.where(u >= BIG * 0.5, jnp.inf, u), iters, res)
 
 
 def eikonal_distance(
@@ -173,8 +144,9 @@ def eikonal_distance(
     *,
     tol: float = 1e-5,
     max_iters: int = 64,
+    method: str = "auto",
 ) -> jnp.ndarray:
     """``f32[H, W]`` travel time from ``sources`` (see :func:`eikonal_solve` for the arguments)."""
     return eikonal_solve(
-        traversable, sources, cell_size, speed, tol=tol, max_iters=max_iters
+        traversable, sources, cell_size, speed, tol=tol, max_iters=max_iters, method=method
     ).distance

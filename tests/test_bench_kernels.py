@@ -13,12 +13,20 @@ def test_bench_kernels_writes_figures(tmp_path):
     out = tmp_path / "kernels.json"
     lines = []
     result = bench_kernels.run(PROCTHOR if procthor_available() else None, out, maps_count=1, repeats=1,
-                               batch_sizes=(2,), replan_interval=10, reference_samples=1, log=lines.append)
+                               batch_sizes=(2,), replan_interval=10, reference_samples=1,
+                               known_count=2, procedural_count=1, log=lines.append)
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
-    k = result["kernels"]
-    assert k["max_abs_error_m"]["eikonal_vs_skfmm1"] < 1e-3
-    assert k["max_abs_error_m"]["edt_vs_scipy"] < 1e-5
-    assert all(v > 0 for v in k["speedup"].values())
+    kinds = result["kernels"]["by_kind"]
+    expected = {"mid_episode", "known_procedural", "open_room"} | (
+        {"known_procthor"} if procthor_available() else set())
+    assert set(kinds) == expected
+    for kind, k in kinds.items():
+        assert k["max_abs_error_m"]["eikonal_vs_skfmm1"] < 1e-3, kind
+        assert k["max_abs_error_m"]["edt_vs_scipy"] < 1e-5, kind
+        assert all(v > 0 for v in k["speedup"].values()), kind
+    # known houses take the strip method, open maps the grid method
+    assert kinds["known_procedural"]["method"] == {"strips": 1, "grid": 0}
+    assert kinds["mid_episode"]["method"]["grid"] == 1 and kinds["open_room"]["method"]["grid"] == 2
     row = result["planning_step"]["by_batch"]["2"]
     assert row["per_episode_ms"]["amortised_step"] < row["per_episode_ms"]["plan_stage"]
     assert any("planning step per episode" in line for line in lines)

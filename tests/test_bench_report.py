@@ -35,13 +35,15 @@ KERNELS = {
     "maps": ["procedural_0"], "map_source": "procedural houses (ProcTHOR houses not found)",
     "backend": "gpu", "devices": 1,
     "kernels": {"compile_s": {"eikonal_distance": 1.25, "distance_transform": 0.5},
-                "median_ms": {"skfmm_order1": 41.5, "skfmm_order2": 60.25,
-                              "eikonal_distance": 5.75, "scipy_edt": 3.5,
-                              "distance_transform": 1.75},
-                "speedup": {"eikonal_vs_skfmm_order1": 41.5 / 5.75,
-                            "eikonal_vs_skfmm_order2": 60.25 / 5.75, "edt_vs_scipy": 2.0},
-                "max_abs_error_m": {"eikonal_vs_skfmm1": 0.00012, "edt_vs_scipy": 0.0},
-                "samples": 20},
+                "by_kind": {"known_procthor": {
+                    "maps": 28, "traversable_share": [0.02, 0.47], "method": {"strips": 28, "grid": 0},
+                    "median_ms": {"skfmm_order1": 41.5, "skfmm_order2": 60.25,
+                                  "eikonal_distance": 5.75, "scipy_edt": 3.5,
+                                  "distance_transform": 1.75},
+                    "speedup": {"eikonal_vs_skfmm_order1": 41.5 / 5.75,
+                                "eikonal_vs_skfmm_order2": 60.25 / 5.75, "edt_vs_scipy": 2.0},
+                    "max_abs_error_m": {"eikonal_vs_skfmm1": 0.00012, "edt_vs_scipy": 0.0},
+                    "samples": 20}}},
     "planning_step": {"strategy": "sharded", "replan_interval": 10,
                       "by_batch": {"1": _batch(250.0, 20.0, 0.5, 2.5, 3.0, 1.0),
                                    "64": _batch(250.0, 4.0, 0.125, 0.525, 6.0, 2.0)}},
@@ -158,9 +160,10 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
     rendered = {name: report.render(name, result) for name, result in RESULTS.items()}
     assert all(text.splitlines()[0] == STAMP_LINE for text in rendered.values())
     k = rendered["kernels"]
-    assert "| eikonal_distance | 5.75 | 1.25 |" in k and "| skfmm_order2 | 60.25 |  |" in k
-    assert "| eikonal_vs_skfmm_order1 | 7.22x |" in k and "| edt_vs_scipy | 2.00x |" in k
-    assert "max abs error (m): eikonal_vs_skfmm1 0.00012, edt_vs_scipy 0" in k
+    assert "compile apart: eikonal_distance 1.25 s, distance_transform 0.50 s" in k
+    # maps, n, traversable, method, eikonal, skfmm 1, skfmm 2, x 1, x 2, EDT, scipy, x scipy, errors
+    assert ("| known_procthor | 28 | 2% to 47% | strips 28 | 5.75 | 41.50 | 60.25 | 7.22x | 10.48x "
+            "| 1.75 | 3.50 | 2.00x | 0.00012 / 0 |") in k
     assert "strategy sharded, replan every 10 steps" in k
     # B, reference, stage, step, amortised, x amortised, x every step, compile
     assert "| 64 | 250.0 | 4.00 | 0.125 | 0.53 | 476.2x | 60.6x | 8.0 |" in k

@@ -70,3 +70,18 @@ def test_vmap_equals_loop_and_compiles_once():
 def test_rejects_non_2d():
     with pytest.raises(ValueError, match="2-D"):
         mj.distance_transform(jnp.zeros((3, 4, 5), bool))
+
+
+def test_the_banded_fold_equals_the_dense_one_and_folds_few_columns_on_rooms(house_maps):
+    """The second pass by blocks folds only the columns within each block's reach; on a fully known
+    house (distance to the non-floor cells) that is a small share of the map's width."""
+    from mvpnav_jax._distance import _band_plan, _banded_envelope, _column_distance_sq, _dense_envelope
+
+    for m in house_maps[:2]:
+        for mask, most in ((~m.free, 0.3), (m.obstacle, 1.0)):
+            mask = jnp.asarray(mask)
+            g2 = _column_distance_sq(mask)
+            k0, k1, steps = _band_plan(g2, jnp.minimum(g2, _column_distance_sq(mask.T).T), mask)
+            assert int(steps) <= most * mask.shape[1], (m.name, int(steps))
+            np.testing.assert_array_equal(np.asarray(_banded_envelope(g2, k0, k1, steps)),
+                                          np.asarray(_dense_envelope(g2)), err_msg=m.name)

@@ -7,9 +7,21 @@ import numpy as np
 import pytest
 
 import mvpnav_jax as mj
+from mvpnav_jax._eikonal import OPEN_SHARE, sweep_inputs
+from mvpnav_jax._eikonal_grid import solve_grid
+from mvpnav_jax._eikonal_strips import STRIP, solve_strips
 from eval.bench import reference_planner as ref
 
 solve = jax.jit(mj.eikonal_solve, static_argnames=("max_iters",))
+METHODS = {"grid": solve_grid, "strips": solve_strips}
+
+
+def solve_with(method, trav, src, cell, speed=None):
+    """``f32[H, W]`` distance from one method, +inf where unreached."""
+    cost, field = sweep_inputs(jnp.asarray(trav), jnp.asarray(src), cell, speed)
+    u, _, res = jax.jit(METHODS[method], static_argnums=(2, 3))(cost, field, 1e-5, 64)
+    assert float(res) <= 1e-5
+    return np.where(np.asarray(u) >= 5e9, np.inf, np.asarray(u))
 
 
 def goal_cell(m, rng):
@@ -35,6 +47,43 @@ def test_matches_skfmm_order1_on_houses(house_maps, synthetic_maps):
         np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want), err_msg=m.name)
         fin = np.isfinite(want)
         np.testing.assert_allclose(got[fin], want[fin], rtol=1e-4, atol=1e-4, err_msg=m.name)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_each_method_matches_skfmm_on_known_and_partial_maps(method, house_maps):
+    """Both methods on a fully known house (floor only) and on the agent's partial map of it
+    (unknown counts as free), whichever the solver would pick for each."""
+    m = house_maps[1]
+    src = sources_at(m.free.shape, goal_cell(m, np.random.default_rng(5)))
+    for trav in (m.free, ~m.obstacle):
+        got = solve_with(method, trav, src, 0.05)
+        want = ref.travel_time(trav, src, 0.05, order=1)
+        np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want))
+        fin = np.isfinite(want)
+        np.testing.assert_allclose(got[fin], want[fin], rtol=1e-4, atol=1e-4, err_msg=method)
+
+
+def test_picks_strips_on_known_houses_and_the_grid_on_open_maps(house_maps):
+    m = house_maps[0]
+    src = sources_at(m.free.shape, goal_cell(m, np.random.default_rng(6)))
+    for trav, method in ((m.free, "strips"), (~m.obstacle, "grid")):
+        assert (trav.mean() < OPEN_SHARE) == (method == "strips")
+        np.testing.assert_array_equal(np.asarray(solve(trav, src, 0.05).distance),
+                                      solve_with(method, trav, src, 0.05), err_msg=method)
+
+
+@pytest.mark.parametrize("shape", [(STRIP + 1, 47), (2 * STRIP, 2 * STRIP + 1), (3 * STRIP + 1, 31)])
+def test_strips_match_skfmm_on_mazes_across_strip_borders(shape):
+    """Random walls, sources on strip border rows and in the last, partial strip."""
+    rng = np.random.default_rng(sum(shape))
+    trav = rng.random(shape) > 0.3
+    src = np.zeros(shape, bool)
+    src[STRIP - 1, 3] = src[min(STRIP, shape[0] - 1), shape[1] - 2] = src[-1, shape[1] // 2] = True
+    got = solve_with("strips", trav, src, 0.1)
+    want = ref.travel_time(trav, src, 0.1, order=1)
+    np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want))
+    fin = np.isfinite(want)
+    np.testing.assert_allclose(got[fin], want[fin], rtol=1e-5, atol=1e-5)
 
 
 def test_close_to_skfmm_order2_on_houses(house_maps):
@@ -133,9 +182,16 @@ def test_vmap_and_batching_strategies_equal_loop(synthetic_maps):
     single = jax.jit(one)
     loop = np.stack([np.asarray(single(t, s)) for t, s in zip(trav, srcs)])
     assert len(traces) == 1
-    for strategy in ("vmap", "map", "sharded_map"):
+    for strategy in ("map", "sharded_map"):
         out = np.asarray(jax.jit(mj.batched(functools.partial(mj.eikonal_distance, cell_size=0.05), strategy))(trav, srcs))
         np.testing.assert_array_equal(out, loop, err_msg=strategy)
+    # Under vmap every map takes the grid method: the same fixed point, reached in another order.
+    vmapped = np.asarray(jax.jit(mj.batched(functools.partial(mj.eikonal_distance, cell_size=0.05), "vmap"))(trav, srcs))
+    cost, field = jax.vmap(lambda t, s: sweep_inputs(t, s, 0.05, None))(trav, srcs)
+    grid = jax.vmap(lambda c, f: solve_grid(c, f, 1e-5, 64)[0])(cost, field)
+    np.testing.assert_array_equal(vmapped, np.where(np.asarray(grid) >= 5e9, np.inf, grid))
+    fin = np.isfinite(loop)
+    np.testing.assert_allclose(vmapped[fin], loop[fin], rtol=1e-5, atol=1e-5)
 
 
 def test_shape_mismatch_is_an_error():

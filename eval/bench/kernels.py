@@ -1,8 +1,10 @@
 """``mvpnav bench kernels``: the JAX kernels against the libraries a user would call instead.
 
-Inputs are mid-episode planner maps (480x480 at 5 cm) from real ProcTHOR houses. Every comparison
-is measured interleaved in one run (reference, then JAX, map after map, repeat after repeat) and
-reported as medians; compile time is measured apart from the steady state.
+Single-map kernels run on three kinds of 480x480 map at 5 cm (:func:`kernel_cases`): the agent's
+mid-episode maps of real ProcTHOR houses, fully known houses (ProcTHOR and procedural) and an open
+room. The planning step runs on the mid-episode maps. Every comparison is measured interleaved in
+one run (reference, then JAX, map after map, repeat after repeat) and reported as medians; compile
+time is measured apart from the steady state.
 """
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import functools
 import platform
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -83,37 +86,90 @@ def _episode(m: PlannerMap, rng, capacity=16):
     return ents, float(m.pose[2] + rng.uniform(-0.5, 0.5))
 
 
-def bench_single_kernels(maps, repeats: int) -> dict:
-    """eikonal_distance vs scikit-fmm and distance_transform vs scipy, one map at a time."""
-    c = maps[0].grid.cell_size
+class KernelCase(NamedTuple):
+    """One single-map input: the Eikonal solve's traversable cells and source, the EDT's mask."""
+
+    traversable: np.ndarray  # bool[H, W]
+    sources: np.ndarray  # bool[H, W], one cell
+    blocked: np.ndarray  # bool[H, W], the cells distance_transform measures from
+
+
+def _source_in_largest_component(traversable: np.ndarray, rng) -> np.ndarray:
+    labels, count = ndimage.label(traversable)
+    biggest = 1 + int(np.argmax(np.bincount(labels.ravel())[1:])) if count else 0
+    cells = np.argwhere(labels == biggest) if count else np.argwhere(np.ones_like(traversable))
+    src = np.zeros(traversable.shape, bool)
+    src[tuple(cells[rng.integers(len(cells))])] = True
+    return src
+
+
+def kernel_cases(procthor_dir: Path | None, maps: list[PlannerMap], known_count: int,
+                 procedural_count: int, shape=(480, 480)) -> dict[str, list[KernelCase]]:
+    """The three kinds of map the kernels meet, by name.
+
+    ``mid_episode``: the agent's maps ``maps`` (seen obstacles block, unknown counts as free).
+    ``known_procthor`` / ``known_procedural``: fully known houses, traversable = the navigable map,
+    the source in its largest component. ``open_room``: one 480x480 room walled at its border.
+    """
     rng = np.random.default_rng(0)
-    cases = [(jnp.asarray(~m.obstacle), jnp.asarray(_goal_sources(m, rng)), m) for m in maps]
-    eik, eik_s = _compiled(jax.jit(functools.partial(mj.eikonal_distance, cell_size=c)), *cases[0][:2])
-    edt, edt_s = _compiled(jax.jit(functools.partial(mj.distance_transform, cell_size=c)), cases[0][2].obstacle)
-    compile_s = {"eikonal_distance": eik_s, "distance_transform": edt_s}
+    cases = {"mid_episode": [KernelCase(~m.obstacle, _goal_sources(m, rng), m.obstacle) for m in maps]}
+    houses = []
+    if procthor_dir is not None and (procthor_dir / "asset-database.json").exists():
+        db = load_asset_db(procthor_dir / "asset-database.json")
+        for name, house in load_houses(procthor_dir / "dev"):
+            if len(houses) == known_count:
+                break
+            try:
+                houses.append(house_to_scene(house, db, name=name, source=str(procthor_dir / "dev"),
+                                             cell_size=0.05, shape=shape))
+            except ValueError:
+                continue  # a house larger than the grid
+    cases["known_procthor"] = [
+        KernelCase(h.navigable, _source_in_largest_component(h.navigable, rng), ~h.navigable)
+        for h in houses]
+    from eval.world.scenes.procedural import generate_house
+
+    procedural = [generate_house(seed).centred(shape) for seed in range(procedural_count)]
+    cases["known_procedural"] = [
+        KernelCase(h.navigable, _source_in_largest_component(h.navigable, rng), ~h.navigable)
+        for h in procedural]
+    room = np.ones(shape, bool)
+    room[[0, -1], :] = room[:, [0, -1]] = False
+    cases["open_room"] = [KernelCase(room, _source_in_largest_component(room, rng), ~room)
+                          for _ in range(2)]
+    return {kind: c for kind, c in cases.items() if c}
+
+
+def _kind_kernels(cases: list[KernelCase], c: float, eik, edt, repeats: int) -> dict:
+    """One map kind: medians, ratios, largest errors and the method the solver picked."""
     max_err = {"eikonal_vs_skfmm1": 0.0, "edt_vs_scipy": 0.0}
-    for t, s, m in cases:
-        got, want = np.asarray(eik(t, s)), ref.travel_time(np.asarray(t), np.asarray(s), c, order=1)
+    for case in cases:
+        got = np.asarray(eik(case.traversable, case.sources))
+        want = ref.travel_time(case.traversable, case.sources, c, order=1)
         fin = np.isfinite(want)
-        max_err["eikonal_vs_skfmm1"] = max(max_err["eikonal_vs_skfmm1"], float(np.abs(got[fin] - want[fin]).max()))
-        got_edt, want_edt = np.asarray(edt(m.obstacle)), ref.edt(m.obstacle, c)
+        max_err["eikonal_vs_skfmm1"] = max(max_err["eikonal_vs_skfmm1"],
+                                           float(np.abs(got[fin] - want[fin]).max()))
+        got_edt, want_edt = np.asarray(edt(case.blocked)), ref.edt(case.blocked, c)
         max_err["edt_vs_scipy"] = max(max_err["edt_vs_scipy"], float(np.abs(got_edt - want_edt).max()))
     times = {k: [] for k in ("skfmm_order1", "skfmm_order2", "eikonal_distance", "scipy_edt", "distance_transform")}
     for _ in range(repeats):
-        for t, s, m in cases:
-            tn, sn = np.asarray(t), np.asarray(s)
+        for case in cases:
             for order in (1, 2):
                 start = time.perf_counter()
-                ref.travel_time(tn, sn, c, order=order)
+                ref.travel_time(case.traversable, case.sources, c, order=order)
                 times[f"skfmm_order{order}"].append(time.perf_counter() - start)
-            times["eikonal_distance"].append(_timed(eik, t, s))
+            times["eikonal_distance"].append(_timed(eik, case.traversable, case.sources))
             start = time.perf_counter()
-            ndimage.distance_transform_edt(~m.obstacle)
+            ndimage.distance_transform_edt(~case.blocked)
             times["scipy_edt"].append(time.perf_counter() - start)
-            times["distance_transform"].append(_timed(edt, m.obstacle))
+            times["distance_transform"].append(_timed(edt, case.blocked))
     med = {k: float(np.median(v)) for k, v in times.items()}
+    shares = [float(np.mean(case.traversable & ~case.sources)) for case in cases]
     return {
-        "compile_s": compile_s,
+        "maps": len(cases),
+        "traversable_share": [min(shares), max(shares)],
+        "method": {"strips": sum(x <= mj.EIKONAL_OPEN_SHARE for x in shares),
+                   "grid": sum(x > mj.EIKONAL_OPEN_SHARE for x in shares)},
         "median_ms": {k: v * 1e3 for k, v in med.items()},
         "speedup": {
             "eikonal_vs_skfmm_order1": med["skfmm_order1"] / med["eikonal_distance"],
@@ -123,6 +179,17 @@ def bench_single_kernels(maps, repeats: int) -> dict:
         "max_abs_error_m": max_err,
         "samples": len(times["scipy_edt"]),
     }
+
+
+def bench_single_kernels(cases: dict[str, list[KernelCase]], c: float, repeats: int) -> dict:
+    """eikonal_distance vs scikit-fmm and distance_transform vs scipy, one map at a time, per kind."""
+    first = next(iter(cases.values()))[0]
+    eik, eik_s = _compiled(jax.jit(functools.partial(mj.eikonal_distance, cell_size=c)),
+                           first.traversable, first.sources)
+    edt, edt_s = _compiled(jax.jit(functools.partial(mj.distance_transform, cell_size=c)), first.blocked)
+    return {"compile_s": {"eikonal_distance": eik_s, "distance_transform": edt_s},
+            "by_kind": {kind: _kind_kernels(c_list, c, eik, edt, repeats)
+                        for kind, c_list in cases.items()}}
 
 
 def bench_planning_step(maps, batch_sizes, repeats: int, replan_interval: int, reference_samples: int) -> dict:
@@ -180,8 +247,9 @@ def bench_planning_step(maps, batch_sizes, repeats: int, replan_interval: int, r
 
 
 def run(procthor_dir: Path | None, out_path: Path, maps_count=4, repeats=5, batch_sizes=(1, 16, 64),
-        replan_interval=10, reference_samples=8, log=print) -> dict:
+        replan_interval=10, reference_samples=8, known_count=30, procedural_count=8, log=print) -> dict:
     maps, source = load_bench_maps(procthor_dir, maps_count)
+    cases = kernel_cases(procthor_dir, maps, known_count, procedural_count)
     log(f"maps: {len(maps)} x {maps[0].grid.shape} at {maps[0].grid.cell_size} m, {source}")
     log(f"machine: {platform.machine()} {platform.processor() or ''}, jax {jax.__version__} "
         f"backend {jax.default_backend()} with {jax.local_device_count()} device(s)")
@@ -190,7 +258,7 @@ def run(procthor_dir: Path | None, out_path: Path, maps_count=4, repeats=5, batc
         "map_source": source,
         "backend": jax.default_backend(),
         "devices": jax.local_device_count(),
-        "kernels": bench_single_kernels(maps, repeats),
+        "kernels": bench_single_kernels(cases, maps[0].grid.cell_size, repeats),
     }
     log("\n" + kernels_single_table(result["kernels"]))
     result["planning_step"] = bench_planning_step(maps, batch_sizes, repeats, replan_interval, reference_samples)

@@ -45,17 +45,23 @@ class ReportError(ValueError):
 # --- the tables, one per benchmark (each benchmark prints its own with these) -------------------
 
 def kernels_single_table(k: dict) -> str:
-    """Single-map kernel times, compile times, ratios and errors (``result["kernels"]``)."""
-    samples = f"median of {k['samples']} calls" if "samples" in k else "median"
-    lines = [f"single map, {samples} (compile apart):", "",
-             "| kernel | median (ms) | compile (s) |", "|---|---|---|"]
-    for name, ms in k["median_ms"].items():
-        compile_s = k["compile_s"].get(name)
-        lines.append(f"| {name} | {ms:.2f} | {'' if compile_s is None else f'{compile_s:.2f}'} |")
-    lines += ["", "| ratio | x |", "|---|---|"]
-    lines += [f"| {name} | {x:.2f}x |" for name, x in k["speedup"].items()]
-    errors = ", ".join(f"{name} {e:.2g}" for name, e in k["max_abs_error_m"].items())
-    return "\n".join(lines + ["", f"max abs error (m): {errors}"])
+    """Single-map kernel times per map kind, ratios and errors (``result["kernels"]``)."""
+    comp = k["compile_s"]
+    lines = [f"single map, medians (compile apart: eikonal_distance {comp['eikonal_distance']:.2f} s, "
+             f"distance_transform {comp['distance_transform']:.2f} s):", "",
+             "| maps | n | traversable | method | eikonal (ms) | skfmm 1 (ms) | skfmm 2 (ms) "
+             "| x skfmm 1 | x skfmm 2 | EDT (ms) | scipy (ms) | x scipy | max error eik / EDT (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for kind, row in k["by_kind"].items():
+        ms, x, err = row["median_ms"], row["speedup"], row["max_abs_error_m"]
+        lo, hi = row["traversable_share"]
+        methods = ", ".join(f"{name} {n}" for name, n in row["method"].items() if n)
+        lines.append(
+            f"| {kind} | {row['maps']} | {lo:.0%} to {hi:.0%} | {methods} | {ms['eikonal_distance']:.2f} "
+            f"| {ms['skfmm_order1']:.2f} | {ms['skfmm_order2']:.2f} | {x['eikonal_vs_skfmm_order1']:.2f}x "
+            f"| {x['eikonal_vs_skfmm_order2']:.2f}x | {ms['distance_transform']:.2f} | {ms['scipy_edt']:.2f} "
+            f"| {x['edt_vs_scipy']:.2f}x | {err['eikonal_vs_skfmm1']:.2g} / {err['edt_vs_scipy']:.2g} |")
+    return "\n".join(lines)
 
 
 def kernels_planning_table(p: dict) -> str:

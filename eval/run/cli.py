@@ -84,7 +84,10 @@ def _parser() -> argparse.ArgumentParser:
     k = bench_sub.add_parser("kernels", help="planning kernels against scikit-fmm, scipy and the reference loop")
     k.add_argument("--procthor", type=Path, default=DEFAULT_PROCTHOR,
                    help="folder with asset-database.json and dev/ (default: %(default)s)")
-    k.add_argument("--maps", type=int, default=4, help="number of house maps")
+    k.add_argument("--maps", type=int, default=4, help="number of mid-episode house maps")
+    k.add_argument("--known-maps", type=int, default=30,
+                   help="fully known ProcTHOR houses (the dev houses that fit 480x480)")
+    k.add_argument("--procedural-maps", type=int, default=8, help="fully known procedural houses")
     k.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported")
     k.add_argument("--batch-sizes", default="1,16,64", help="comma-separated batch sizes")
     k.add_argument("--replan-interval", type=int, default=10,
@@ -408,7 +411,8 @@ def _run(args: argparse.Namespace) -> int:
 
         sizes = tuple(int(b) for b in args.batch_sizes.split(","))
         bench_kernels.run(args.procthor, args.out, args.maps, args.repeats, sizes,
-                          args.replan_interval, args.reference_samples)
+                          args.replan_interval, args.reference_samples, args.known_maps,
+                          args.procedural_maps)
     elif args.command == "bench":
         run = importlib.import_module(f"eval.bench.{args.target}").run
         sizes = tuple(int(b) for b in args.batch_sizes.split(","))
