@@ -79,12 +79,17 @@ def _run_until_first_record(out: Path, **popen):
     return command, start_until_first_record(command, out / "episodes.jsonl", **popen)
 
 
-def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path):
+def test_resume_after_sigkill_equals_a_clean_run(sequential, tmp_path, capsys):
     out = tmp_path / "run"
     command, proc = _run_until_first_record(out, stderr=subprocess.DEVNULL, start_new_session=True)
     records = out / "episodes.jsonl"
+    # a second run into the folder while the first writes it is refused, naming the first
+    assert cli.main(command[3:] + ["--resume"]) == 2
+    assert f"{out} is in use by another run (pid {proc.pid} on host" in capsys.readouterr().err
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    # its lock file stays behind, naming the dead process; the resume below is not blocked
+    assert json.loads((out / ".lock").read_text())["pid"] == proc.pid
     done = records.read_text().count("\n")
     assert 1 <= done < 4
     again = subprocess.run(command + ["--resume"], cwd=REPO, capture_output=True, text=True,

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from eval.run.config import EvalConfig, apply_overrides, load_ablations
+from eval.run.output_folder import hold
 from eval.run.report import ablation_table
 
 __all__ = ["run_ablations"]
@@ -18,6 +19,7 @@ def run_ablations(cfg: EvalConfig, path: str | Path | None = None, only=None, *,
 
     Raises:
       ValueError: a name in ``only`` that is not an ablation (named, with the known ones).
+      eval.run.output_folder.FolderInUse: another run writes into ``run.out``.
     """
     from eval.run.evaluate import run_eval
 
@@ -28,12 +30,12 @@ def run_ablations(cfg: EvalConfig, path: str | Path | None = None, only=None, *,
         raise ValueError(f"unknown ablation {unknown[0]!r}; known: {', '.join(ablations)}")
     out = Path(cfg.run.out)
     results, records = {}, {}
-    for name in names:
-        run_cfg = apply_overrides(cfg, ablations[name] + [f"run.out={out / name}"])
-        results[name] = run_eval(run_cfg, resume=resume)
-        lines = (Path(run_cfg.run.out) / "episodes.jsonl").read_text().splitlines()
-        records[name] = [json.loads(line) for line in lines if line.strip()]
-    table = ablation_table(results, records)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "ablation.md").write_text(table + "\n")
+    with hold(out):  # each ablation's run holds its own subfolder too
+        for name in names:
+            run_cfg = apply_overrides(cfg, ablations[name] + [f"run.out={out / name}"])
+            results[name] = run_eval(run_cfg, resume=resume)
+            lines = (Path(run_cfg.run.out) / "episodes.jsonl").read_text().splitlines()
+            records[name] = [json.loads(line) for line in lines if line.strip()]
+        table = ablation_table(results, records)
+        (out / "ablation.md").write_text(table + "\n")
     return table

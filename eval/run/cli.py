@@ -274,7 +274,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run a command; a bad input (file, key or value) prints its message and returns 2."""
+    """Run a command; a bad input (file, key or value), a folder another run holds or a write
+    that fails (disk full, read-only) prints its message and returns 2."""
     parser = _parser()
     # key=value overrides may also follow options (``--resume key=value``)
     args, extra = parser.parse_known_args(argv)
@@ -283,13 +284,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(loose or extra)}")
     if extra:
         args.overrides = list(args.overrides) + extra
+    from eval.run.output_folder import FolderInUse, WriteFailed
     from eval.run.ray_executor import RayError, WorkersLost
     from eval.run.scheduler import ResumeError
 
     try:
         return _run(args)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError, ResumeError,
-            RayError) as err:
+    except (ValueError, KeyError, OSError, ResumeError, RayError, FolderInUse,
+            WriteFailed) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"mvpnav: error: {message}", file=sys.stderr)
         return 2

@@ -610,7 +610,9 @@ def _override(tree: dict, text: str) -> None:
     try:
         value = yaml.safe_load(value_text)
     except yaml.YAMLError as e:
-        raise ConfigError(f"{source}: the value {value_text!r} is not valid YAML ({e})") from None
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]  # PyYAML's is 5 lines
+        raise ConfigError(f"{source}: the value {value_text!r} is not valid YAML ({problem})") \
+            from None
     cls, node, prefix = EvalConfig, tree, ""
     for i, part in enumerate(parts):
         tp = _field_type(cls, prefix, part, source)

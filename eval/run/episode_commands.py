@@ -20,7 +20,7 @@ from eval.world.scene_catalog import open_catalog
 __all__ = ["generate"]
 
 
-def generate(cfg: EvalConfig, out: Path, stream=sys.stderr,
+def generate(cfg: EvalConfig, out: Path, stream=None,
              houses: Sequence[str] | None = None) -> Path:
     """Sample ``cfg``'s episodes house by house and write them to ``out``; returns the path.
     ``houses``: only these of ``run.scenes``' houses (``mvpnav tune``'s split), the episodes
@@ -29,6 +29,7 @@ def generate(cfg: EvalConfig, out: Path, stream=sys.stderr,
     Raises:
       ValueError: no episode could be sampled, or a house of ``houses`` is not in the scenes.
     """
+    stream = sys.stderr if stream is None else stream
     run, proto = cfg.run, protocol_of(cfg)
     catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
                            seed=run.seed)

@@ -25,6 +25,7 @@ from eval.run.episode_feed import (EpisodeFeed, HousePlan, ordered_keys, plan_fr
                                    plan_sampled)
 from eval.world.episodes import goal_set
 from eval.world.habitat_io import read_episodes
+from eval.run.output_folder import hold
 from eval.run.progress import Progress
 from eval.run.report import (plot_per_category, plot_trajectories, plot_value_layers, results_table,
                          summarize, trajectory_sample, write_report, write_summary)
@@ -97,13 +98,23 @@ def _fingerprint(cfg: EvalConfig, keys) -> str:
 
 
 def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
-             stream=sys.stderr) -> dict:
+             stream=None) -> dict:
     """Run (or resume) the evaluation ``cfg`` describes; returns the summary.
+
+    The folder is held (``eval.run.output_folder.hold``) from the first check to the report.
 
     Raises:
       eval.run.scheduler.ResumeError: ``resume`` on a folder of another run.
       FileExistsError: the folder holds results and ``resume`` is off.
+      eval.run.output_folder.FolderInUse: another run writes into the folder.
+      eval.run.output_folder.WriteFailed: a write into the folder failed (its file named).
     """
+    with hold(cfg.run.out):
+        # the stream is looked up now, not at import: a caller (a test) may have replaced it
+        return _run_eval(cfg, resume, progress, stream or sys.stderr)
+
+
+def _run_eval(cfg: EvalConfig, resume: bool, progress: bool, stream) -> dict:
     out = Path(cfg.run.out)
     if not resume and (out / "episodes.jsonl").exists():
         raise FileExistsError(f"{out} already holds a run (episodes.jsonl); pass --resume to "
@@ -263,10 +274,11 @@ def _plots(files: RunFiles, summary: dict, catalog, sample, cfg: EvalConfig) -> 
     return {name: str(Path(p).relative_to(out)) for name, p in plots.items()}
 
 
-def print_results(summary: dict, out: str | Path, stream=sys.stdout) -> None:
-    """The headline table, then how long the run took and where its report is."""
-    print(results_table(summary), file=stream)
-    print(run_footer(summary, out), file=stream)
+def print_results(summary: dict, out: str | Path, stream=None) -> None:
+    """The headline table, then how long the run took and where its report is (on ``stream``,
+    default ``sys.stdout``)."""
+    print(results_table(summary), file=stream or sys.stdout)
+    print(run_footer(summary, out), file=stream or sys.stdout)
 
 
 def run_footer(summary: dict, out: str | Path) -> str:

@@ -45,6 +45,9 @@ def show(spec: str, asset_db, which: str, num_episodes: int, seed: int, out: Pat
     scenes, problems = load_scenes(spec, asset_db=asset_db, num_scenes=max(1, int(which) + 1)
                                    if which.isdigit() else 1, seed=seed, skip_bad=True)
     _report(problems)
+    if not scenes:
+        raise ValueError(f"--scenes {spec!r}: no house could be read ("
+                         + "; ".join(p.error for p in problems[:3]) + ")")
     scene = _pick(scenes, which)
     episodes = sample_episodes(scene, num_episodes, seed)
     starts = [(*e.start_position, e.start_yaw) for e in episodes]

@@ -22,7 +22,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
+import sys
 import threading
 import time
 import zlib
@@ -33,6 +35,7 @@ import numpy as np
 
 from eval.agent import BatchAgent, EpisodeOutcome
 from eval.agent.decision_records import save_decisions
+from eval.run.output_folder import writing
 
 __all__ = ["episode_seed", "job_key", "record_key", "RunFiles", "RecordBook", "Scheduler",
            "ResumeError", "sample_arrays", "tagged", "CtrlC"]
@@ -106,11 +109,14 @@ class RunFiles:
         return records
 
     def append(self, record: dict) -> None:
-        """Append one record and make it durable."""
-        with open(self.records_path, "a") as f:
-            f.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        """Append one record and make it durable; a failed write raises ``WriteFailed`` (a
+        torn line it leaves is cut off by the next ``read_records``)."""
+        line = json.dumps(record, allow_nan=False, default=_plain) + "\n"
+        with writing(self.records_path, "the records file"):
+            with open(self.records_path, "a") as f:
+                f.write(line)
+                f.flush()
+                os.fsync(f.fileno())
 
     def save_sample(self, outcome: EpisodeOutcome, key: str | None = None) -> None:
         """The episode's path (and value layers, when kept) for the report's figures, under
@@ -120,14 +126,16 @@ class RunFiles:
 
     def save_sample_arrays(self, key: str, arrays: dict[str, np.ndarray]) -> None:
         """A sample's arrays (``sample_arrays``) under ``key``."""
-        self.samples.mkdir(exist_ok=True)
-        np.savez_compressed(self.sample_path(key), **arrays)
+        with writing(self.sample_path(key), "the sample"):
+            self.samples.mkdir(exist_ok=True)
+            np.savez_compressed(self.sample_path(key), **arrays)
 
     def save_decisions(self, key: str, arrays: dict) -> None:
         """Episode ``key``'s decision records (``EpisodeOutcome.decisions``) in ``decisions/``:
         written before its record, so a record of a run that records them has its file."""
         if arrays:
-            save_decisions(self.decisions, {**arrays, "key": np.str_(key)})
+            with writing(self.decisions, f"the decisions of {key} in"):
+                save_decisions(self.decisions, {**arrays, "key": np.str_(key)})
 
     def sample_path(self, key: str) -> Path:
         """Where the sample of episode ``key`` goes."""
@@ -152,27 +160,53 @@ class RunFiles:
 
         state = {"finished": finished.astype(np.int8), "written": np.int64(written),
                  "fingerprint": np.frombuffer(self.fingerprint.encode(), np.uint8).copy()}
-        manager = self._checkpoints()
-        if manager.latest_step() == written:  # nothing finished since
-            return
-        manager.save(written, args=ocp.args.StandardSave(state), force=True)
-        manager.wait_until_finished()
+        # orbax reports a failed write as an OSError, or as tensorstore's ValueError
+        with writing(self.out / "checkpoints" / str(written), "the checkpoint",
+                     (OSError, ValueError)):
+            manager = self._checkpoints()
+            if manager.latest_step() == written:  # nothing finished since
+                return
+            manager.save(written, args=ocp.args.StandardSave(state), force=True)
+            manager.wait_until_finished()
 
     def load_state(self) -> dict | None:
-        """The latest checkpoint ({finished, written}), or None; a foreign one raises."""
+        """The latest checkpoint ({finished, written}), or None; a foreign one raises.
+
+        A checkpoint that cannot be read (torn, or from another version) is reported on stderr,
+        set aside as ``checkpoints.unreadable/`` and taken as None: the run resumes
+        from ``episodes.jsonl``, which holds every finished episode."""
         import orbax.checkpoint as ocp
 
-        manager = self._checkpoints()
-        step = manager.latest_step()
-        if step is None:
+        folder = self.out / "checkpoints"
+        try:
+            manager = self._checkpoints()
+            step = manager.latest_step()
+            if step is None:
+                return None
+            state = manager.restore(step, args=ocp.args.StandardRestore())
+            fingerprint = bytes(np.asarray(state["fingerprint"], np.uint8)).decode()
+            finished, written = np.asarray(state["finished"]), int(state["written"])
+        except Exception as err:  # noqa: BLE001  (orbax's and tensorstore's errors vary)
+            self._set_aside(folder)
+            why = (str(err).splitlines() or [""])[0][:200]
+            print(f"mvpnav: warning: cannot read the checkpoint in {folder} "
+                  f"({type(err).__name__}: {why}); moved it to {folder.name}.unreadable and "
+                  f"resuming from {self.records_path}", file=sys.stderr)
             return None
-        state = manager.restore(step, args=ocp.args.StandardRestore())
-        fingerprint = bytes(np.asarray(state["fingerprint"], np.uint8)).decode()
         if fingerprint != self.fingerprint:
             raise ResumeError(f"{self.out} holds another run (fingerprint {fingerprint}, this run "
                               f"{self.fingerprint}): a different config or episode list")
-        return {"finished": np.asarray(state["finished"]).astype(bool),
-                "written": int(state["written"])}
+        return {"finished": finished.astype(bool), "written": written}
+
+    def _set_aside(self, folder: Path) -> None:
+        """Move an unreadable checkpoint folder out of the way (an older one set aside goes)."""
+        self.close()
+        self._manager = None
+        aside = folder.with_name(folder.name + ".unreadable")
+        with writing(aside, "the folder for the unreadable checkpoint"):
+            shutil.rmtree(aside, ignore_errors=True)
+            if folder.exists():
+                os.replace(folder, aside)
 
     def close(self) -> None:
         if self._manager is not None:

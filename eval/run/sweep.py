@@ -38,6 +38,7 @@ from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, config_to_dict
                              protocol_of)
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
 from eval.run.evaluate import MAP_NOTE, backend_notes
+from eval.run.output_folder import hold
 from eval.run.progress import Progress
 from eval.run.report import METRICS, _figure, _md_table, _save, summarize, write_summary
 from eval.run.scheduler import ResumeError, RunFiles, Scheduler, _scene_key, record_key
@@ -190,7 +191,9 @@ class GroupRunner:
 
     def __init__(self, cfg: EvalConfig, catalog, plans, errors, files: RunFiles,
                  keys: Sequence[str], on_disk: Sequence[dict], *, progress: bool = True,
-                 stream=sys.stderr, log=sys.stdout):
+                 stream=None, log=None):
+        stream = sys.stderr if stream is None else stream
+        log = sys.stdout if log is None else log
         self.cfg, self.catalog, self.plans, self.errors = cfg, catalog, plans, errors
         self.files, self.keys = files, list(keys)
         self.error_keys = [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
@@ -319,7 +322,7 @@ class GroupRunner:
 
 
 def open_sweep(cfg: EvalConfig, spec: SweepSpec, keys_of, resume: bool, *, progress=True,
-               stream=sys.stderr, log=sys.stdout) -> GroupRunner:
+               stream=None, log=None) -> GroupRunner:
     """Plan the base config's run, check and open the folder ``cfg.run.out`` for the sweep
     ``spec`` (``keys_of(episodes)``: every job key it can run) and return its ``GroupRunner``.
 
@@ -327,6 +330,8 @@ def open_sweep(cfg: EvalConfig, spec: SweepSpec, keys_of, resume: bool, *, progr
       FileExistsError: the folder holds a sweep and ``resume`` is off, or an eval run.
       eval.run.scheduler.ResumeError: ``resume`` on a folder of another run.
     """
+    stream = sys.stderr if stream is None else stream
+    log = sys.stdout if log is None else log
     from eval.run.evaluate import plan_run
 
     out = Path(cfg.run.out)
@@ -347,7 +352,7 @@ def open_sweep(cfg: EvalConfig, spec: SweepSpec, keys_of, resume: bool, *, progr
 
 def run_sweep(cfg: EvalConfig, spec: SweepSpec | str | Path, *, resume: bool = False,
               base_overrides: Sequence[str] = (), config_file: str | Path | None = None,
-              progress: bool = True, stream=sys.stderr, log=sys.stdout) -> dict:
+              progress: bool = True, stream=None, log=None) -> dict:
     """Run (or resume) the sweep ``spec`` over the base config ``cfg`` into ``cfg.run.out``;
     returns the content of ``sweep.json``.
 
@@ -363,14 +368,25 @@ def run_sweep(cfg: EvalConfig, spec: SweepSpec | str | Path, *, resume: bool = F
       eval.run.config.ConfigError: a bad SPEC (before anything runs).
       eval.run.scheduler.ResumeError: ``resume`` on a folder of another run.
       FileExistsError: the folder holds a sweep and ``resume`` is off.
+      eval.run.output_folder.FolderInUse: another run writes into the folder (held, as
+        ``run_eval``'s, from the first check to the last table).
     """
+    stream = sys.stderr if stream is None else stream
+    log = sys.stdout if log is None else log
     if not isinstance(spec, SweepSpec):
         spec = load_spec(spec, cfg)
-    if spec.kind == "search":
-        from eval.run.sweep_search import run_search
+    with hold(cfg.run.out):
+        if spec.kind == "search":
+            from eval.run.sweep_search import run_search
 
-        return run_search(cfg, spec, resume=resume, base_overrides=base_overrides,
-                          config_file=config_file, progress=progress, stream=stream, log=log)
+            return run_search(cfg, spec, resume=resume, base_overrides=base_overrides,
+                              config_file=config_file, progress=progress, stream=stream, log=log)
+        return _run_grid(cfg, spec, resume, base_overrides, config_file, progress, stream, log)
+
+
+def _run_grid(cfg: EvalConfig, spec: SweepSpec, resume: bool, base_overrides, config_file,
+              progress: bool, stream, log) -> dict:
+    """``run_sweep`` of a grid or a list of points, the folder held."""
     started = time.perf_counter()
     groups = group_points(spec.points, cfg)
     print(f"sweep {spec.path}: {len(spec.points)} points in {len(groups)} group(s); points that "
@@ -606,9 +622,10 @@ def _rate_line(result: dict) -> str:
     return line
 
 
-def print_sweep(result: dict, out: str | Path, file=sys.stdout) -> None:
+def print_sweep(result: dict, out: str | Path, file=None) -> None:
     """The table's rows in short, then the sweep's time and rate (episodes per hour over the
     whole sweep, to compare with ``mvpnav eval``) and where its table is."""
+    file = sys.stdout if file is None else file
     for r in result["points"]:
         d = r["vs_first"].get("spl")
         diff = "" if d is None or d["diff"] is None else (

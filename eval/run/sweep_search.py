@@ -151,9 +151,11 @@ def _objective(records: Sequence[dict], metric: str) -> float | None:
 
 def run_search(cfg: EvalConfig, spec: SweepSpec, *, resume: bool = False,
                base_overrides: Sequence[str] = (), config_file=None, progress: bool = True,
-               stream=sys.stderr, log=sys.stdout) -> dict:
+               stream=None, log=None) -> dict:
     """Run (or resume) the search ``spec`` over the base config ``cfg`` into ``cfg.run.out``;
     returns the content of ``sweep.json`` (arguments and errors as ``run_sweep``'s)."""
+    stream = sys.stderr if stream is None else stream
+    log = sys.stdout if log is None else log
     import optuna
     from optuna.trial import TrialState
 

@@ -38,6 +38,7 @@ import yaml
 
 from eval.agent.decision_records import load_decisions
 from eval.run.config import EvalConfig, apply_overrides, config_to_dict, planner_params
+from eval.run.output_folder import hold
 from eval.tune.decision_data import prepare_episode, run_decisions, stack_rows
 from eval.tune.optimise import fit
 from mvpnav_jax import TUNED, TUNING_BOUNDS
@@ -113,7 +114,7 @@ def _rows(run_dir: Path, catalog, houses: set, radius: float, log) -> tuple[list
 def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_run: Path | None = None,
              check_episodes: int | None = None, learning_rate: float = DEFAULT_LEARNING_RATE,
              temperature: float = DEFAULT_TEMPERATURE, check: bool = True,
-             stream=sys.stderr) -> dict:
+             stream=None) -> dict:
     """Tune ``cfg``'s planner (module docstring); returns ``tune.json``'s content.
 
     Args:
@@ -127,14 +128,23 @@ def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_run: Path | N
 
     Raises:
       ValueError: too few houses, no usable decision, or planner values outside the bounds.
+      eval.run.output_folder.FolderInUse: another run writes into ``out`` (held for the
+        whole tuning; each of its runs holds its own subfolder too).
     """
+    stream = sys.stderr if stream is None else stream
+    with hold(out):
+        return _tune(cfg, Path(out), steps, from_run, check_episodes, learning_rate,
+                     temperature, check, stream)
+
+
+def _tune(cfg: EvalConfig, out: Path, steps, from_run, check_episodes, learning_rate,
+          temperature, check, stream) -> dict:
+    """``run_tune``, its folder held."""
     from eval.run.config import protocol_of
     from eval.run.episode_commands import generate
     from eval.world.scene_catalog import open_catalog
 
     started = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     run = cfg.run
     catalog = open_catalog(run.scenes, asset_db=run.asset_db, num_scenes=run.num_scenes,
                            seed=run.seed)

@@ -194,9 +194,12 @@ class _Reader:
     def number(self, d, key: str, where: str) -> float:
         v = self.need(d, key, where)
         try:
-            return float(v)
+            out = float(v)
         except (TypeError, ValueError):
-            raise ValueError(f"{self.path}: {where}: {key} must be a number, got {v!r}") from None
+            out = math.nan
+        if not math.isfinite(out):  # NaN and Infinity included, which json reads
+            raise ValueError(f"{self.path}: {where}: {key} must be a finite number, got {v!r}")
+        return out
 
     def vector(self, d, key: str, where: str, n: int) -> list[float]:
         v = self.need(d, key, where)
@@ -204,8 +207,8 @@ class _Reader:
             out = [float(a) for a in v]
         except (TypeError, ValueError):
             out = []
-        if len(out) != n:
-            raise ValueError(f"{self.path}: {where}: {key} must be {n} numbers, got {v!r}")
+        if len(out) != n or not all(math.isfinite(a) for a in out):
+            raise ValueError(f"{self.path}: {where}: {key} must be {n} finite numbers, got {v!r}")
         return out
 
 

@@ -507,6 +507,8 @@ def _asset_db(asset_db) -> tuple[dict, str]:
     """The asset database and the SHA-256 of its content (its file's bytes)."""
     if isinstance(asset_db, dict):
         return asset_db, hashlib.sha256(json.dumps(asset_db, sort_keys=True).encode()).hexdigest()
+    if not Path(asset_db).is_file():
+        raise FileNotFoundError(f"--asset-db {str(asset_db)!r}: no such file")
     digest = hashlib.sha256(Path(asset_db).read_bytes()).hexdigest()
     return _procthor.load_asset_db(asset_db), digest
 

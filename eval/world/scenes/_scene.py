@@ -28,6 +28,7 @@ AGENT_RADIUS = 0.18  # HM3D ObjectNav agent (habitat-lab objectnav_hm3d.yaml)
 AGENT_HEIGHT = 0.88
 MAX_CLIMB = 0.10  # object bands lower than this (rugs, a book on the floor) do not block
 MAX_BANDS = 4
+MAX_GRID_SIDE = 8192  # cells: 410 m at 5 cm, far beyond any house; a bool raster is then 64 MB
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -97,9 +98,21 @@ def fit_grid(points: np.ndarray, cell_size: float = 0.05, margin: float = 0.5,
              multiple: int = 16) -> GridSpec:
     """The smallest grid (rounded up to ``multiple`` cells) covering ``points`` float[N, 2] with
     ``margin`` metres around them. Its origin is a multiple of ``cell_size``, so geometry laid out
-    on that lattice (the procedural houses' walls) falls on cell boundaries."""
+    on that lattice (the procedural houses' walls) falls on cell boundaries.
+
+    Raises:
+      ValueError: the points are not finite, or span more than ``MAX_GRID_SIDE`` cells (a house
+        with a stray coordinate, whose rasters would not fit in memory).
+    """
+    if not np.isfinite(points).all():
+        raise ValueError("the floor has a coordinate that is not a finite number")
     lo = np.min(points, 0) - margin
     hi = np.max(points, 0) + margin
+    if ((hi - lo) / cell_size > MAX_GRID_SIDE).any():
+        width, depth = hi - lo
+        raise ValueError(f"the floor spans {width:.4g} m by {depth:.4g} m, over "
+                         f"{MAX_GRID_SIDE} cells of {cell_size} m on a side: a coordinate far "
+                         "off the house?")
     cells = np.ceil((hi - lo) / cell_size / multiple).astype(int) * multiple
     centre = 0.5 * (lo + hi)
     origin = np.floor((centre - 0.5 * cells * cell_size) / cell_size + 0.5) * cell_size

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import gzip
 import json
+import math
 import re
 from pathlib import Path
 
@@ -101,6 +102,8 @@ class _Where:
         value = self.field(d, key, where)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(f"{where}.{key} is not a number: {value!r}")
+        if not math.isfinite(value):  # JSON's NaN and Infinity, which Python's json reads
+            raise self.error(f"{where}.{key} is not a finite number: {value!r}")
         return float(value)
 
     def points(self, d, key: str, where: str, axes: str) -> np.ndarray:
