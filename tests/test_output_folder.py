@@ -213,3 +213,23 @@ def test_a_disk_that_fills_mid_run_exits_2_and_resume_loses_nothing(tmp_path, mo
     assert cli.main(argv + ["--resume"]) == 0
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert records[0] == first and len({(r["scene_id"], r["episode_id"]) for r in records}) == 3
+
+
+def test_a_report_that_cannot_be_written_names_it_and_resume_writes_it(tmp_path, monkeypatch,
+                                                                      capsys):
+    out = tmp_path / "run"
+    argv = ["eval", "--out", str(out), "--batch-size", "1", *QUICK, "protocol.max_steps=5"]
+    from eval.run import evaluate
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(evaluate, "write_report", full)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"cannot write the report {out / 'report.md'}: No space left on device" in err
+    assert "--resume" in err and "Traceback" not in err
+    records = (out / "episodes.jsonl").read_text()
+    monkeypatch.undo()
+    assert cli.main(argv + ["--resume"]) == 0
+    assert (out / "report.md").exists() and (out / "episodes.jsonl").read_text() == records

@@ -25,7 +25,7 @@ from eval.run.episode_feed import (EpisodeFeed, HousePlan, ordered_keys, plan_fr
                                    plan_sampled)
 from eval.world.episodes import goal_set
 from eval.world.habitat_io import read_episodes
-from eval.run.output_folder import hold
+from eval.run.output_folder import hold, writing
 from eval.run.progress import Progress
 from eval.run.report import (plot_per_category, plot_trajectories, plot_value_layers, results_table,
                          summarize, trajectory_sample, write_report, write_summary)
@@ -111,7 +111,7 @@ def run_eval(cfg: EvalConfig, *, resume: bool = False, progress: bool = True,
     """
     with hold(cfg.run.out):
         # the stream is looked up now, not at import: a caller (a test) may have replaced it
-        return _run_eval(cfg, resume, progress, stream or sys.stderr)
+        return _run_eval(cfg, resume, progress, sys.stderr if stream is None else stream)
 
 
 def _run_eval(cfg: EvalConfig, resume: bool, progress: bool, stream) -> dict:
@@ -175,10 +175,16 @@ def _run_eval(cfg: EvalConfig, resume: bool, progress: bool, stream) -> dict:
         # run's earlier ones)
         **(stats or {"reasoning": None}),
     }
-    write_summary(out, summary)
+    # every record is synced by now: a failed write names its file, and --resume writes these again
+    with writing(out / "summary.json", "the summary"):
+        write_summary(out, summary)
     records = files.read_records()
-    write_report(out, summary, _plots(files, summary, catalog, sample, cfg),
-                 _videos(out, records, run.videos), records)
+    with writing(out / "plots", "the plots"):
+        plots = _plots(files, summary, catalog, sample, cfg)
+    with writing(out / "videos", "the videos"):
+        videos = _videos(out, records, run.videos)
+    with writing(out / "report.md", "the report"):
+        write_report(out, summary, plots, videos, records)
     return summary
 
 
@@ -277,8 +283,9 @@ def _plots(files: RunFiles, summary: dict, catalog, sample, cfg: EvalConfig) -> 
 def print_results(summary: dict, out: str | Path, stream=None) -> None:
     """The headline table, then how long the run took and where its report is (on ``stream``,
     default ``sys.stdout``)."""
-    print(results_table(summary), file=stream or sys.stdout)
-    print(run_footer(summary, out), file=stream or sys.stdout)
+    stream = sys.stdout if stream is None else stream
+    print(results_table(summary), file=stream)
+    print(run_footer(summary, out), file=stream)
 
 
 def run_footer(summary: dict, out: str | Path) -> str:
