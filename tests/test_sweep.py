@@ -188,6 +188,32 @@ def test_a_two_key_grid_gets_its_table_plots_heat_map_and_best_config(tmp_path):
     assert summary["config"]["planner"]["sigma_theta_deg"] == 30.0
 
 
+def test_a_sweep_output_that_cannot_be_written_is_named_with_the_way_on(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from eval.run import sweep
+    from eval.run.output_folder import WriteFailed
+
+    base = load_config(None, [f"run.out={tmp_path}"])
+    spec = parse_spec({"grid": {"planner.sigma_theta_deg": [15, 30]}}, base, "grid.yaml")
+    records = [{"point": p.name, "episode_id": "0", "scene_id": "h", "object_category": "bed",
+                "success": 1.0, "spl": 0.5, "soft_spl": 0.5, "distance_to_goal": 0.0,
+                "num_steps": 10, "stop_reason": "stop", "error": None, "fallbacks": []}
+               for p in spec.points]
+    run = {"wall_s": 1.0, "episodes_run": 2, "episodes_kept": 0, "episodes_per_hour": 7200.0,
+           "houses": 1, "groups": [{"wall_s": 1.0, "episodes_run": 2}],
+           "points": {p.name: {"episodes_run": 1, "episodes_kept": 0} for p in spec.points}}
+
+    def full(*args):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(sweep.os, "replace", full)
+    with pytest.raises(WriteFailed, match=r"points/sigma_theta_deg=15/episodes\.jsonl: No space left on "
+                                          r"device.*--resume"):
+        write_outputs(tmp_path, spec, group_points(spec.points, base), records, {}, run, [])
+
+
 # ------------------------------------------------------------------------------- a run
 
 

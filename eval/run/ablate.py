@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from eval.run.config import EvalConfig, apply_overrides, load_ablations
-from eval.run.output_folder import hold
+from eval.run.output_folder import hold, writing
 from eval.run.report import ablation_table
 
 __all__ = ["run_ablations"]
@@ -37,5 +37,6 @@ def run_ablations(cfg: EvalConfig, path: str | Path | None = None, only=None, *,
             lines = (Path(run_cfg.run.out) / "episodes.jsonl").read_text().splitlines()
             records[name] = [json.loads(line) for line in lines if line.strip()]
         table = ablation_table(results, records)
-        (out / "ablation.md").write_text(table + "\n")
+        with writing(out / "ablation.md", "the ablation table"):
+            (out / "ablation.md").write_text(table + "\n")
     return table

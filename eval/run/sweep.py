@@ -38,7 +38,7 @@ from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, config_to_dict
                              protocol_of)
 from eval.run.episode_feed import EpisodeFeed, ordered_keys
 from eval.run.evaluate import MAP_NOTE, backend_notes
-from eval.run.output_folder import hold
+from eval.run.output_folder import hold, writing
 from eval.run.progress import Progress
 from eval.run.report import METRICS, _figure, _md_table, _save, summarize, write_summary
 from eval.run.scheduler import ResumeError, RunFiles, Scheduler, _scene_key, record_key
@@ -430,11 +430,13 @@ def _check_fingerprint(files: RunFiles, resume: bool) -> None:
 # Outputs.
 
 def _write_text(path: Path, text: str) -> None:
-    """Write ``text`` whole (a temporary file renamed over ``path``)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """Write ``text`` whole (a temporary file renamed over ``path``); a failed write raises
+    ``WriteFailed`` naming ``path``."""
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
 
 
 def _get(cfg, key: str):
@@ -478,7 +480,8 @@ def write_outputs(out: str | Path, spec: SweepSpec, groups: Sequence[SweepGroup]
                                   else None),
             "houses": sweep_run["houses"],
         }
-        write_summary(folder, summary)
+        with writing(folder / "summary.json", "the summary"):
+            write_summary(folder, summary)
     stats = compare_runs(by_point)
     first = spec.points[0].name
     rows = []
