@@ -189,10 +189,17 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
     assert "memory (MB) of each run" not in sc  # runs of 48 episodes: no slope
     long = rendered["scale-long"]
     assert "| procedural:1000 | 1000 (10) | cold |" in long
-    # at 200, 400, ..., 2000 episodes; from 500 on: 1100 to 1130, 2 MB per 100 episodes
+    # at 200, 400, ..., 2000 episodes; from 500 on: 1100 to 1130, 2 MB per 100 episodes, in
+    # moves of 1 MB per sample: a creep, no step
     assert ("- procedural:1000 (cold caches), 2000 episodes: 1040 / 1080 / 1102 / 1106 / 1110 / "
             "1114 / 1118 / 1122 / 1126 / 1130; after warm-up 1100 to 1130, +20 per 1,000 "
-            "episodes") in long
+            "episodes; 0 steps of 2 MB or more (+0 MB); between them +20.0 per 1,000 episodes: "
+            "grows (below 10 per 1,000 counts as flat)") in long
+    # flat but for two steps (a compilation, a house): the slope sees them, the creep does not
+    stepped = [[t, n, 1100.0 + 15 * (n >= 1000) + 15 * (n >= 1500)] for t, n, _ in LONG_CURVE]
+    line = report.memory_curve({**LONG["rows"][0], "rss_curve": stepped})
+    assert "2 steps of 2 MB or more (+30 MB: at 1000 (+15), 1500 (+15) episodes); between " \
+           "them +0.0 per 1,000 episodes: flat" in line
     sw = rendered["sweep"]
     assert "| `mvpnav eval`, 24 episodes | 24 | 180 | 480 |" in sw
     assert "| `mvpnav sweep`, 3 points x 8 episodes (1 group) | 24 | 150 | 576 |" in sw

@@ -160,34 +160,53 @@ def scale_table(result: dict | list) -> str:
     if curves:
         lines += ["", f"memory (MB) of each run of {LONG_RUN} episodes or more at every tenth of "
                       "its episodes; after warm-up (the last three quarters of the episodes) its "
-                      "range and least-squares slope:", ""]
+                      "range, its least-squares slope, its steps and its creep between them:", ""]
         lines += curves
     return "\n".join(lines)
 
 
 LONG_RUN = 500  # episodes: a shorter run's slope per 1,000 episodes says nothing
+# MB between two samples of the curve (10 s, a few episodes) from which a move counts as a step
+# (a kernel compiled for a new shape, a house loaded) rather than the creep a per-episode cost
+# (records, samples, caches, plots) would make
+STEP_MB = 2.0
+# MB per 1,000 episodes of creep after warm-up below which a run's memory counts as flat: at this
+# rate a run of 30,000 episodes would grow by less than 300 MB
+FLAT_SLOPE = 10.0
 
 
 def memory_curve(row: dict) -> str | None:
-    """One line for a run of ``LONG_RUN`` episodes or more: the resident set at each tenth of
-    ``row``'s episodes (from its ``rss_curve`` of (seconds, records, MB) samples) and, over the
-    last three quarters, its range and its slope in MB per 1,000 episodes; None for a shorter run
-    or a curve that does not reach every tenth."""
+    """One line for a run of ``LONG_RUN`` episodes or more, from its ``rss_curve`` of (seconds,
+    records, MB) samples: the resident set at each tenth of ``row``'s episodes and, over the last
+    three quarters (after warm-up), its range, its least-squares slope in MB per 1,000 episodes,
+    its steps (moves of ``STEP_MB`` or more between two samples) and its creep between the steps
+    per 1,000 episodes, flat below ``FLAT_SLOPE``. None for a shorter run or a curve that does not
+    reach every tenth."""
     curve, done = row.get("rss_curve") or [], row["episodes"]
     if done < LONG_RUN:
         return None
     tenths = [next((m for _, n, m in curve if n >= q * done / 10), None) for q in range(1, 11)]
+    if curve and tenths[-1] is None:
+        tenths[-1] = curve[-1][2]  # the run ended between two samples
     after = [(n, m) for _, n, m in curve if n >= done / 4]
-    if None in tenths or len(after) < 2:
+    if None in tenths or len(after) < 2 or after[-1][0] == after[0][0]:
         return None
     mean_n = sum(n for n, _ in after) / len(after)
     mean_m = sum(m for _, m in after) / len(after)
     spread = sum((n - mean_n) ** 2 for n, _ in after)
-    slope = sum((n - mean_n) * (m - mean_m) for n, m in after) / spread if spread else 0.0
+    slope = 1000 * sum((n - mean_n) * (m - mean_m) for n, m in after) / spread if spread else 0.0
     low, high = min(m for _, m in after), max(m for _, m in after)
+    moves = [(n1, n2, m2 - m1) for (n1, m1), (n2, m2) in zip(after, after[1:])]
+    steps = [(n2, dm) for n1, n2, dm in moves if abs(dm) >= STEP_MB]
+    creep = 1000 * sum(dm for _, _, dm in moves if abs(dm) < STEP_MB) / (after[-1][0] - after[0][0])
+    listed = ", ".join(f"{n} ({dm:+.0f})" for n, dm in steps)
     return (f"- {row['source']} ({row['scene_cache_state']} caches), {done} episodes: "
             f"{' / '.join(f'{m:.0f}' for m in tenths)}; after warm-up {low:.0f} to {high:.0f}, "
-            f"{1000 * slope:+.0f} per 1,000 episodes")
+            f"{slope:+.0f} per 1,000 episodes; {len(steps)} steps of {STEP_MB:.0f} MB or more "
+            f"({sum(dm for _, dm in steps):+.0f} MB"
+            f"{': at ' + listed + ' episodes' if steps else ''}); between them "
+            f"{creep:+.1f} per 1,000 episodes: {'flat' if creep < FLAT_SLOPE else 'grows'} "
+            f"(below {FLAT_SLOPE:.0f} per 1,000 counts as flat)")
 
 
 def sweep_table(result: dict) -> str:
