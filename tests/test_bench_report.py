@@ -200,6 +200,9 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
     line = report.memory_curve({**LONG["rows"][0], "rss_curve": stepped})
     assert "2 steps of 2 MB or more (+30 MB: at 1000 (+15), 1500 (+15) episodes); between " \
            "them +0.0 per 1,000 episodes: flat" in line
+    # samples every 250 s; a compilation 3 s before the first step's later sample
+    line = report.memory_curve({**LONG["rows"][0], "rss_curve": stepped, "compile_s": [4997.0]})
+    assert "2 steps of 2 MB or more (+30 MB, 1 of them with a compilation: at 1000 (+15)" in line
     sw = rendered["sweep"]
     assert "| `mvpnav eval`, 24 episodes | 24 | 180 | 480 |" in sw
     assert "| `mvpnav sweep`, 3 points x 8 episodes (1 group) | 24 | 150 | 576 |" in sw

@@ -179,7 +179,8 @@ def memory_curve(row: dict) -> str | None:
     """One line for a run of ``LONG_RUN`` episodes or more, from its ``rss_curve`` of (seconds,
     records, MB) samples: the resident set at each tenth of ``row``'s episodes and, over the last
     three quarters (after warm-up), its range, its least-squares slope in MB per 1,000 episodes,
-    its steps (moves of ``STEP_MB`` or more between two samples) and its creep between the steps
+    its steps (moves of ``STEP_MB`` or more between two samples; with ``compile_s``, the seconds
+    at which the run compiled, how many came with a compilation) and its creep between the steps
     per 1,000 episodes, flat below ``FLAT_SLOPE``. None for a shorter run or a curve that does not
     reach every tenth."""
     curve, done = row.get("rss_curve") or [], row["episodes"]
@@ -196,14 +197,20 @@ def memory_curve(row: dict) -> str | None:
     spread = sum((n - mean_n) ** 2 for n, _ in after)
     slope = 1000 * sum((n - mean_n) * (m - mean_m) for n, m in after) / spread if spread else 0.0
     low, high = min(m for _, m in after), max(m for _, m in after)
-    moves = [(n1, n2, m2 - m1) for (n1, m1), (n2, m2) in zip(after, after[1:])]
-    steps = [(n2, dm) for n1, n2, dm in moves if abs(dm) >= STEP_MB]
-    creep = 1000 * sum(dm for _, _, dm in moves if abs(dm) < STEP_MB) / (after[-1][0] - after[0][0])
-    listed = ", ".join(f"{n} ({dm:+.0f})" for n, dm in steps)
+    timed = [(t, n, m) for t, n, m in curve if n >= done / 4]
+    moves = [(t1, t2, n2, m2 - m1) for (t1, _, m1), (t2, n2, m2) in zip(timed, timed[1:])]
+    steps = [(t1, t2, n2, dm) for t1, t2, n2, dm in moves if abs(dm) >= STEP_MB]
+    creep = 1000 * sum(dm for *_, dm in moves if abs(dm) < STEP_MB) / (after[-1][0] - after[0][0])
+    compiles = row.get("compile_s")
+    # a step "with a compilation": one ended between the two samples or in the 10 s before
+    with_compile = ("" if compiles is None else
+                    f", {sum(any(t1 - 10.0 < c <= t2 for c in compiles) for t1, t2, *_ in steps)} "
+                    "of them with a compilation")
+    listed = ", ".join(f"{n} ({dm:+.0f})" for _, _, n, dm in steps)
     return (f"- {row['source']} ({row['scene_cache_state']} caches), {done} episodes: "
             f"{' / '.join(f'{m:.0f}' for m in tenths)}; after warm-up {low:.0f} to {high:.0f}, "
             f"{slope:+.0f} per 1,000 episodes; {len(steps)} steps of {STEP_MB:.0f} MB or more "
-            f"({sum(dm for _, dm in steps):+.0f} MB"
+            f"({sum(dm for *_, dm in steps):+.0f} MB{with_compile}"
             f"{': at ' + listed + ' episodes' if steps else ''}); between them "
             f"{creep:+.1f} per 1,000 episodes: {'flat' if creep < FLAT_SLOPE else 'grows'} "
             f"(below {FLAT_SLOPE:.0f} per 1,000 counts as flat)")

@@ -8,8 +8,9 @@ episodes per hour over the whole process (start-up included), the peak resident 
 process (``ru_maxrss`` from ``wait4``) and how memory moved during the run: the resident set
 sampled every half second, reported at each quarter of the episodes (with the time each quarter
 was reached), so a long run shows whether it is flat after warm-up; ``scale.json`` keeps the curve
-every 10 s (and its last sample), from which ``bench report`` tells a creep that would follow the
-episodes from the steps a compilation or a house makes. Ratios are against the first source.
+every 10 s (and its last sample) and when the run compiled a kernel, from which ``bench report``
+tells a creep that would follow the episodes from the steps a compilation or a house makes.
+Ratios are against the first source.
 
 The compilation cache is a folder of the benchmark's own (``--out``/xla), empty at the start: the
 first run of the first source compiles, later runs load what they need.
@@ -104,7 +105,9 @@ def _one_run(scenes: str, asset_db: str | None, episodes: int, batch_size: int, 
             "first_record_s": first[0] if first[0] is not None else wall,
             "episodes_per_hour": 3600.0 * done / wall, "peak_rss_mb": peak,
             "rss_mb_at_quarters": quarters, "seconds_at_quarters": reached,
-            "rss_curve": curve, "houses": summary["run"]["houses"],
+            "rss_curve": curve,
+            "compile_s": [round(t - launched, 2) for t in summary["run"].get("compile_unix", [])],
+            "houses": summary["run"]["houses"],
             "houses_loaded": summary["run"]["houses_loaded"],
             "scene_cache": summary["run"]["scene_cache"],
             "pool_shapes": summary["run"]["pool"]["shapes"],

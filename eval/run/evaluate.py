@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.agent import AgentSettings, BatchAgent
+from eval.run import compile_log
 from eval.run.config import (RUN_KEYS_BESIDE_RESULTS, EvalConfig, backend_specs, config_to_dict,
                              planner_params, protocol_of)
 from eval.run.episode_feed import (EpisodeFeed, HousePlan, ordered_keys, plan_from_file,
@@ -120,7 +121,8 @@ def _run_eval(cfg: EvalConfig, resume: bool, progress: bool, stream) -> dict:
         raise FileExistsError(f"{out} already holds a run (episodes.jsonl); pass --resume to "
                               "continue it or choose another --out")
     run = cfg.run
-    started = time.perf_counter()
+    started, started_unix = time.perf_counter(), time.time()
+    compile_log.start()
     catalog, plans, errors = plan_run(cfg)
     keys = ordered_keys(plans) + [f"{e['scene_id']}/{e['episode_id']}" for e in errors]
     files = RunFiles(out, _fingerprint(cfg, keys))
@@ -171,6 +173,9 @@ def _run_eval(cfg: EvalConfig, resume: bool, progress: bool, stream) -> dict:
         "first_record_s": first[0] if first else None, "last_record_s": last[0],
         "first_step_unix": scheduler.first_step,
         "houses": len(catalog), "executor": executor,
+        # when this process compiled (or loaded from the cache) a kernel: the run's on Ray is
+        # its workers', which these do not hold
+        **({"compile_unix": compile_log.times(started_unix)} if run.ray is None else {}),
         # a backend that calls a model counts its requests (this process's, not a resumed
         # run's earlier ones)
         **(stats or {"reasoning": None}),
