@@ -186,9 +186,13 @@ def memory_curve(row: dict) -> str | None:
     curve, done = row.get("rss_curve") or [], row["episodes"]
     if done < LONG_RUN:
         return None
-    tenths = [next((m for _, n, m in curve if n >= q * done / 10), None) for q in range(1, 11)]
-    if curve and tenths[-1] is None:
-        tenths[-1] = curve[-1][2]  # the run ended between two samples
+    end = next((i for i, (_, n, _) in enumerate(curve) if n >= done), len(curve) - 1)
+    curve = curve[:end + 1]  # not the report written after the last record, nor the exit
+    if not curve:
+        return None
+    # the last tenth: the first sample with every record, or the last before the run ended
+    tenths = [next((m for _, n, m in curve if n >= q * done / 10), None) for q in range(1, 10)]
+    tenths.append(curve[-1][2])
     after = [(n, m) for _, n, m in curve if n >= done / 4]
     if None in tenths or len(after) < 2 or after[-1][0] == after[0][0]:
         return None

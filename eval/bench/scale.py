@@ -8,7 +8,7 @@ episodes per hour over the whole process (start-up included), the peak resident 
 process (``ru_maxrss`` from ``wait4``) and how memory moved during the run: the resident set
 sampled every half second, reported at each quarter of the episodes (with the time each quarter
 was reached), so a long run shows whether it is flat after warm-up; ``scale.json`` keeps the curve
-every 10 s (and its last sample) and when the run compiled a kernel, from which ``bench report``
+every 10 s (and the first sample with every record) and when the run compiled a kernel, from which ``bench report``
 tells a creep that would follow the episodes from the steps a compilation or a house makes.
 Ratios are against the first source.
 
@@ -95,10 +95,12 @@ def _one_run(scenes: str, asset_db: str | None, episodes: int, batch_size: int, 
         quarters.append(round(at[0][1], 1) if at else round(peak, 1))
         reached.append(round(at[0][0], 1) if at else round(wall, 1))
     curve, last = [], -1e9  # (seconds, records, MB) every 10 s: the memory curve of a long run
-    for i, (t, n, m) in enumerate(samples):
-        if t - last >= 10.0 or i == len(samples) - 1:  # and the last: the run's end
+    ended = False  # and the first sample with every record: a run can end between two
+    for t, n, m in samples:
+        if t - last >= 10.0 or (n >= done and not ended):
             curve.append((round(t, 1), n, round(m, 1)))
             last = t
+        ended = ended or n >= done
     stepped = summary["run"]["first_step_unix"]
     return {"scenes": scenes, "episodes": done, "wall_s": wall,
             "first_step_s": stepped - launched if stepped else wall,
