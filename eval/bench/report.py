@@ -193,7 +193,8 @@ def memory_curve(row: dict) -> str | None:
     # the last tenth: the first sample with every record, or the last before the run ended
     tenths = [next((m for _, n, m in curve if n >= q * done / 10), None) for q in range(1, 10)]
     tenths.append(curve[-1][2])
-    after = [(n, m) for _, n, m in curve if n >= done / 4]
+    timed = [(t, n, m) for t, n, m in curve if n >= done / 4]
+    after = [(n, m) for _, n, m in timed]
     if None in tenths or len(after) < 2 or after[-1][0] == after[0][0]:
         return None
     mean_n = sum(n for n, _ in after) / len(after)
@@ -201,7 +202,6 @@ def memory_curve(row: dict) -> str | None:
     spread = sum((n - mean_n) ** 2 for n, _ in after)
     slope = 1000 * sum((n - mean_n) * (m - mean_m) for n, m in after) / spread if spread else 0.0
     low, high = min(m for _, m in after), max(m for _, m in after)
-    timed = [(t, n, m) for t, n, m in curve if n >= done / 4]
     moves = [(t1, t2, n2, m2 - m1) for (t1, _, m1), (t2, n2, m2) in zip(timed, timed[1:])]
     steps = [(t1, t2, n2, dm) for t1, t2, n2, dm in moves if abs(dm) >= STEP_MB]
     creep = 1000 * sum(dm for *_, dm in moves if abs(dm) < STEP_MB) / (after[-1][0] - after[0][0])
