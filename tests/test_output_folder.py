@@ -219,12 +219,14 @@ def test_a_report_that_cannot_be_written_names_it_and_resume_writes_it(tmp_path,
                                                                       capsys):
     out = tmp_path / "run"
     argv = ["eval", "--out", str(out), "--batch-size", "1", *QUICK, "protocol.max_steps=5"]
-    from eval.run import evaluate
+    write_text = Path.write_text
 
-    def full(*args, **kwargs):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    def full_at_the_report(path, *args, **kwargs):
+        if path.name == "report.md":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return write_text(path, *args, **kwargs)
 
-    monkeypatch.setattr(evaluate, "write_report", full)
+    monkeypatch.setattr(Path, "write_text", full_at_the_report)
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert f"cannot write the report {out / 'report.md'}: No space left on device" in err

@@ -8,9 +8,9 @@ episodes per hour over the whole process (start-up included), the peak resident 
 process (``ru_maxrss`` from ``wait4``) and how memory moved during the run: the resident set
 sampled every half second, reported at each quarter of the episodes (with the time each quarter
 was reached), so a long run shows whether it is flat after warm-up; ``scale.json`` keeps the curve
-every 10 s (and the first sample with every record) and when the run compiled a kernel, from which ``bench report``
-tells a creep that would follow the episodes from the steps a compilation or a house makes.
-Ratios are against the first source.
+every 10 s (and the first sample with every record) and when the run compiled a kernel, from
+which ``bench report`` tells a creep that would follow the episodes from the steps a compilation
+or a house makes. Ratios are against the first source.
 
 The compilation cache is a folder of the benchmark's own (``--out``/xla), empty at the start: the
 first run of the first source compiles, later runs load what they need.

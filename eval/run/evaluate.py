@@ -180,16 +180,14 @@ def _run_eval(cfg: EvalConfig, resume: bool, progress: bool, stream) -> dict:
         # run's earlier ones)
         **(stats or {"reasoning": None}),
     }
-    # every record is synced by now: a failed write names its file, and --resume writes these again
-    with writing(out / "summary.json", "the summary"):
-        write_summary(out, summary)
+    # every record is synced by now: a failed write of the summary, a plot or the report names
+    # its file (eval.run.report), and --resume writes them again
+    write_summary(out, summary)
     records = files.read_records()
-    with writing(out / "plots", "the plots"):
-        plots = _plots(files, summary, catalog, sample, cfg)
+    plots = _plots(files, summary, catalog, sample, cfg)
     with writing(out / "videos", "the videos"):
         videos = _videos(out, records, run.videos)
-    with writing(out / "report.md", "the report"):
-        write_report(out, summary, plots, videos, records)
+    write_report(out, summary, plots, videos, records)
     return summary
 
 

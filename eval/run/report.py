@@ -33,6 +33,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patheffects import Normal, Stroke
 
+from eval.run.output_folder import writing
+
 __all__ = ["METRICS", "ABLATION_ORDER", "PATH_COLOUR", "summarize", "results_table",
            "write_summary", "write_report", "ablation_table", "trajectory_sample",
            "plot_trajectories", "plot_value_layers", "plot_per_category"]
@@ -203,8 +205,9 @@ def ablation_table(results: Mapping[str, dict],
 def write_summary(out_dir: str | Path, summary: dict) -> Path:
     """Write ``summary.json`` into ``out_dir`` (created); returns its path."""
     path = Path(out_dir) / "summary.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(summary, indent=2) + "\n")
+    with writing(path, "the summary"):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary, indent=2) + "\n")
     return path
 
 
@@ -226,7 +229,8 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
       The report's path.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with writing(out_dir / "report.md", "the report"):
+        out_dir.mkdir(parents=True, exist_ok=True)
     proto = summary["protocol"]
     steps = "-" if summary["mean_num_steps"] is None else f"{summary['mean_num_steps']:.1f}"
     parts = [f"# MVP-Nav evaluation: protocol {proto.get('name', '?')}",
@@ -270,7 +274,8 @@ def write_report(out_dir: str | Path, summary: dict, plots: Mapping[str, str | P
     parts += ["## Config", "```yaml\n" + yaml.safe_dump(summary["config"], sort_keys=False)
               + "```"]
     path = out_dir / "report.md"
-    path.write_text("\n\n".join(parts) + "\n")
+    with writing(path, "the report"):
+        path.write_text("\n\n".join(parts) + "\n")
     return path
 
 
@@ -323,8 +328,9 @@ def _figure(width: float, height: float) -> Figure:
 
 def _save(fig: Figure, path: str | Path) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")
+    with writing(path, "the plot"):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, format="png")
     return path
 
 

@@ -480,8 +480,7 @@ def write_outputs(out: str | Path, spec: SweepSpec, groups: Sequence[SweepGroup]
                                   else None),
             "houses": sweep_run["houses"],
         }
-        with writing(folder / "summary.json", "the summary"):
-            write_summary(folder, summary)
+        write_summary(folder, summary)
     stats = compare_runs(by_point)
     first = spec.points[0].name
     rows = []
