@@ -26,25 +26,29 @@ CHUNK = 8  # diagonals per in-place inner loop
 
 
 def _shear(x: jnp.ndarray, diagonals) -> jnp.ndarray:
-    """``[R, W]`` strip to ``[R, W + R + 1]`` with each diagonal in one column, by padding and reshaping.
+    """``[R, W]`` strip to ``[R, W + R + 1]`` with each diagonal in one column.
 
     Anti-diagonals: ``out[r, r + c + 1] = x[r, c]``. Diagonals (``diagonals`` True):
     ``out[r, c + R - r] = x[r, c]``. Columns 0 and ``W + R`` and the cells off the strip hold ``BIG``.
+    One in-place row write per row: a pad and reshape to the same layout lowers to a loop that
+    computes each cell's source index, 7x slower (85 us against 12 us on a 34x480 strip here).
     """
     r, w = x.shape
-    if diagonals:
-        return jnp.pad(jnp.pad(x, ((0, 0), (r, 0)), constant_values=BIG).reshape(-1), (0, r),
-                       constant_values=BIG).reshape(r, w + r + 1)
-    anti = jnp.pad(x, ((0, 0), (0, r)), constant_values=BIG).reshape(-1)[: r * (w + r - 1)]
-    return jnp.pad(anti.reshape(r, w + r - 1), ((0, 0), (1, 1)), constant_values=BIG)
+    out = jnp.full((r, w + r + 1), BIG, x.dtype)
+    for i in range(r):
+        start = r - i if diagonals else i + 1
+        out = out.at[i, start:start + w].set(x[i])
+    return out
 
 
 def _unshear(s: jnp.ndarray, w: int, diagonals) -> jnp.ndarray:
-    """Inverse of :func:`_shear`: ``[R, W + R + 1]`` back to ``[R, W]``."""
+    """Inverse of :func:`_shear`: ``[R, W + R + 1]`` back to ``[R, W]``, by slicing the flat strip
+    so that each row's cells start a row of a reshape (row by row slices cost 3x to 5x more)."""
     r = s.shape[0]
+    flat = s.reshape(-1)
     if diagonals:
-        return s.reshape(-1)[: r * (w + r)].reshape(r, w + r)[:, r:]
-    return jnp.pad(s[:, 1:-1].reshape(-1), (0, r)).reshape(r, w + r)[:, :w]
+        return flat[r: r + r * (w + r)].reshape(r, w + r)[:, :w]
+    return jnp.pad(flat[1:], (0, r + 1)).reshape(r, w + r + 2)[:, :w]
 
 
 def _intervals(mask: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
