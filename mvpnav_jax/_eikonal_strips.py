@@ -30,15 +30,17 @@ def _shear(x: jnp.ndarray, diagonals) -> jnp.ndarray:
 
     Anti-diagonals: ``out[r, r + c + 1] = x[r, c]``. Diagonals (``diagonals`` True):
     ``out[r, c + R - r] = x[r, c]``. Columns 0 and ``W + R`` and the cells off the strip hold ``BIG``.
-    One in-place row write per row: a pad and reshape to the same layout lowers to a loop that
-    computes each cell's source index, 7x slower (85 us against 12 us on a 34x480 strip here).
+    One in-place write per row, in a loop (unrolled, it compiles 3x slower and runs no faster): a
+    pad and reshape to the anti-diagonal layout lowers to a loop that computes each cell's source
+    index, 5x to 7x slower (60 to 85 us against 12 us for a 34x480 strip here).
     """
     r, w = x.shape
-    out = jnp.full((r, w + r + 1), BIG, x.dtype)
-    for i in range(r):
+
+    def row(i, out):
         start = r - i if diagonals else i + 1
-        out = out.at[i, start:start + w].set(x[i])
-    return out
+        return jax.lax.dynamic_update_slice(out, x[i][None], (i, start))
+
+    return jax.lax.fori_loop(0, r, row, jnp.full((r, w + r + 1), BIG, x.dtype))
 
 
 def _unshear(s: jnp.ndarray, w: int, diagonals) -> jnp.ndarray:
