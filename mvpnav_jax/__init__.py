@@ -7,7 +7,6 @@ Shapes use ``H, W`` for the map, ``N`` for entity slots and ``B`` for the batch.
 from ._batching import STRATEGIES, batched, configure_host_devices, replicate, resolve_strategy
 from ._distance import distance_transform
 from ._eikonal import METHODS as EIKONAL_METHODS
-from ._eikonal import OPEN_SHARE as EIKONAL_OPEN_SHARE
 from ._eikonal import EikonalResult, eikonal_distance, eikonal_solve
 from ._grid import GridSpec
 from ._lowlevel import (
@@ -60,7 +59,6 @@ from ._value_map import (
 
 __all__ = [
     "EIKONAL_METHODS",
-    "EIKONAL_OPEN_SHARE",
     "MOVE_FORWARD",
     "STOP",
     "STRATEGIES",

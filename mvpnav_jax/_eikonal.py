@@ -19,10 +19,11 @@ Two methods reach the same fixed point (``_eikonal_grid`` and ``_eikonal_strips`
   follows the reachable cells, about ``(cells in the traversable rows' span) x sweeps``, but each step
   is narrow.
 
-One map at a time (``jit``, ``lax.map``) the solver picks by the traversable share of the grid: the
-strip method below ``OPEN_SHARE`` (a fully known house: its floor is 10% to 50% of the grid), the grid
-method above (an agent's map, where unknown cells count as free). Under ``vmap`` it always takes the
-grid method, whose steps batch in lockstep, instead of running both branches of the choice.
+``"auto"`` takes the strip method for one map at a time (``jit``, ``lax.map``): on this project's CPU
+it is the faster one on every kind of map measured, fully known houses, an agent's maps (unknown
+counts as free) and an open room (docs/benchmarks.md, "Kernels"). Under ``vmap`` it takes the grid
+method, whose wide steps batch in lockstep, where the strips' narrow ones would run as long as the
+slowest map in the batch.
 """
 from __future__ import annotations
 
@@ -36,11 +37,6 @@ from jax.custom_batching import custom_vmap
 from ._eikonal_grid import solve_grid
 from ._eikonal_strips import solve_strips
 from ._eikonal_update import BIG
-
-# Traversable share of the grid above which the grid method is faster (measured on this project's
-# 480x480 maps, docs/benchmarks.md "Kernels").
-OPEN_SHARE = 0.5
-
 
 class EikonalResult(NamedTuple):
     """What :func:`eikonal_solve` returns."""
@@ -64,10 +60,7 @@ def _solver(tol: float, max_iters: int, method: str):
 
     @custom_vmap
     def solve(cost, field):
-        open_grid = jnp.mean(cost < BIG) > OPEN_SHARE
-        return jax.lax.cond(open_grid,
-                            lambda: solve_grid(cost, field, tol, max_iters),
-                            lambda: solve_strips(cost, field, tol, max_iters))
+        return solve_strips(cost, field, tol, max_iters)
 
     @solve.def_vmap
     def _batched(axis_size, in_batched, cost, field):
@@ -115,9 +108,7 @@ def eikonal_solve(
         not traversable). ``None`` means 1 everywhere, so the result is a geodesic distance in metres.
       tol: stop when one more update would change no cell by more than this (the result's units).
       max_iters: bound on iterations (four sweeps each).
-      method: ``"grid"``, ``"strips"`` or ``"auto"`` (see the module docstring); static. A caller
-        whose maps are always open (the planner's, where unknown counts as free) names ``"grid"``
-        and compiles one method instead of both.
+      method: ``"grid"``, ``"strips"`` or ``"auto"`` (see the module docstring); static.
 
     Returns:
       :class:`EikonalResult`; ``distance`` is ``f32[H, W]``, 0 on sources, ``+inf`` where unreachable

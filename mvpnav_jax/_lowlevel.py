@@ -234,8 +234,7 @@ def plan_step(
     inside = jnp.maximum(jnp.abs(r)[:, None], jnp.abs(r)[None, :]) <= radius
     target_local = target - agent + n
     sources = jnp.zeros_like(local_obstacle).at[target_local[0], target_local[1]].set(True)
-    # A window of the agent's map (unknown counts as free) is open: the grid method.
-    local_field = eikonal_distance(inside & ~local_obstacle, sources, c, speed, method="grid")
+    local_field = eikonal_distance(inside & ~local_obstacle, sources, c, speed)
 
     lookahead = jnp.maximum(params.stg_lookahead / c, 1.0)
     stg_local, reachable = short_term_goal(local_field, lookahead)

@@ -67,9 +67,6 @@ def plan_stage(
         has_goal = has_goal | use_goal
     goal_cell = grid.clip_cell(grid.world_to_cell(goal))
     sources = jnp.zeros(grid.shape, bool).at[goal_cell[0], goal_cell[1]].set(True)
-    # Unknown cells count as free, so the map is open: the grid method, the only one compiled.
     field = eikonal_distance(
-        ~jnp.asarray(obstacle, bool), sources, grid.cell_size, hazard_speed(d_obstacle, params),
-        method="grid",
-    )
+        ~jnp.asarray(obstacle, bool), sources, grid.cell_size, hazard_speed(d_obstacle, params))
     return StagePlan(goal, has_goal, field, layers if return_layers else None)

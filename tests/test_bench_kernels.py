@@ -24,9 +24,6 @@ def test_bench_kernels_writes_figures(tmp_path):
         assert k["max_abs_error_m"]["eikonal_vs_skfmm1"] < 1e-3, kind
         assert k["max_abs_error_m"]["edt_vs_scipy"] < 1e-5, kind
         assert all(v > 0 for v in k["speedup"].values()), kind
-    # known houses take the strip method, open maps the grid method
-    assert kinds["known_procedural"]["method"] == {"strips": 1, "grid": 0}
-    assert kinds["mid_episode"]["method"]["grid"] == 1 and kinds["open_room"]["method"]["grid"] == 2
     row = result["planning_step"]["by_batch"]["2"]
     assert row["per_episode_ms"]["amortised_step"] < row["per_episode_ms"]["plan_stage"]
     assert any("planning step per episode" in line for line in lines)

@@ -36,7 +36,7 @@ KERNELS = {
     "backend": "gpu", "devices": 1,
     "kernels": {"compile_s": {"eikonal_distance": 1.25, "distance_transform": 0.5},
                 "by_kind": {"known_procthor": {
-                    "maps": 28, "traversable_share": [0.02, 0.47], "method": {"strips": 28, "grid": 0},
+                    "maps": 28, "traversable_share": [0.02, 0.47],
                     "median_ms": {"skfmm_order1": 41.5, "skfmm_order2": 60.25,
                                   "eikonal_distance": 5.75, "scipy_edt": 3.5,
                                   "distance_transform": 1.75},
@@ -161,8 +161,8 @@ def test_each_table_carries_the_figures_and_ratios_of_its_json():
     assert all(text.splitlines()[0] == STAMP_LINE for text in rendered.values())
     k = rendered["kernels"]
     assert "compile apart: eikonal_distance 1.25 s, distance_transform 0.50 s" in k
-    # maps, n, traversable, method, eikonal, skfmm 1, skfmm 2, x 1, x 2, EDT, scipy, x scipy, errors
-    assert ("| known_procthor | 28 | 2% to 47% | strips 28 | 5.75 | 41.50 | 60.25 | 7.22x | 10.48x "
+    # maps, n, traversable, eikonal, skfmm 1, skfmm 2, x 1, x 2, EDT, scipy, x scipy, errors
+    assert ("| known_procthor | 28 | 2% to 47% | 5.75 | 41.50 | 60.25 | 7.22x | 10.48x "
             "| 1.75 | 3.50 | 2.00x | 0.00012 / 0 |") in k
     assert "strategy sharded, replan every 10 steps" in k
     # B, reference, stage, step, amortised, x amortised, x every step, compile

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import mvpnav_jax as mj
-from mvpnav_jax._eikonal import OPEN_SHARE, sweep_inputs
+from mvpnav_jax._eikonal import sweep_inputs
 from mvpnav_jax._eikonal_grid import solve_grid
 from mvpnav_jax._eikonal_strips import STRIP, solve_strips
 from eval.bench import reference_planner as ref
@@ -63,13 +63,12 @@ def test_each_method_matches_skfmm_on_known_and_partial_maps(method, house_maps)
         np.testing.assert_allclose(got[fin], want[fin], rtol=1e-4, atol=1e-4, err_msg=method)
 
 
-def test_picks_strips_on_known_houses_and_the_grid_on_open_maps(house_maps):
+def test_auto_takes_the_strips_on_one_map_known_or_open(house_maps):
     m = house_maps[0]
     src = sources_at(m.free.shape, goal_cell(m, np.random.default_rng(6)))
-    for trav, method in ((m.free, "strips"), (~m.obstacle, "grid")):
-        assert (trav.mean() < OPEN_SHARE) == (method == "strips")
+    for trav in (m.free, ~m.obstacle):  # a fully known house; the agent's map, unknown as free
         np.testing.assert_array_equal(np.asarray(solve(trav, src, 0.05).distance),
-                                      solve_with(method, trav, src, 0.05), err_msg=method)
+                                      solve_with("strips", trav, src, 0.05))
 
 
 @pytest.mark.parametrize("shape", [(STRIP + 1, 47), (2 * STRIP, 2 * STRIP + 1), (3 * STRIP + 1, 31)])

@@ -168,8 +168,6 @@ def _kind_kernels(cases: list[KernelCase], c: float, eik, edt, repeats: int) -> 
     return {
         "maps": len(cases),
         "traversable_share": [min(shares), max(shares)],
-        "method": {"strips": sum(x <= mj.EIKONAL_OPEN_SHARE for x in shares),
-                   "grid": sum(x > mj.EIKONAL_OPEN_SHARE for x in shares)},
         "median_ms": {k: v * 1e3 for k, v in med.items()},
         "speedup": {
             "eikonal_vs_skfmm_order1": med["skfmm_order1"] / med["eikonal_distance"],

@@ -49,15 +49,14 @@ def kernels_single_table(k: dict) -> str:
     comp = k["compile_s"]
     lines = [f"single map, medians (compile apart: eikonal_distance {comp['eikonal_distance']:.2f} s, "
              f"distance_transform {comp['distance_transform']:.2f} s):", "",
-             "| maps | n | traversable | method | eikonal (ms) | skfmm 1 (ms) | skfmm 2 (ms) "
+             "| maps | n | traversable | eikonal (ms) | skfmm 1 (ms) | skfmm 2 (ms) "
              "| x skfmm 1 | x skfmm 2 | EDT (ms) | scipy (ms) | x scipy | max error eik / EDT (m) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind, row in k["by_kind"].items():
         ms, x, err = row["median_ms"], row["speedup"], row["max_abs_error_m"]
         lo, hi = row["traversable_share"]
-        methods = ", ".join(f"{name} {n}" for name, n in row["method"].items() if n)
         lines.append(
-            f"| {kind} | {row['maps']} | {lo:.0%} to {hi:.0%} | {methods} | {ms['eikonal_distance']:.2f} "
+            f"| {kind} | {row['maps']} | {lo:.0%} to {hi:.0%} | {ms['eikonal_distance']:.2f} "
             f"| {ms['skfmm_order1']:.2f} | {ms['skfmm_order2']:.2f} | {x['eikonal_vs_skfmm_order1']:.2f}x "
             f"| {x['eikonal_vs_skfmm_order2']:.2f}x | {ms['distance_transform']:.2f} | {ms['scipy_edt']:.2f} "
             f"| {x['edt_vs_scipy']:.2f}x | {err['eikonal_vs_skfmm1']:.2g} / {err['edt_vs_scipy']:.2g} |")
