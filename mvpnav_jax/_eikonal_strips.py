@@ -21,8 +21,10 @@ import jax.numpy as jnp
 
 from ._eikonal_update import BIG, godunov
 
-STRIP = 32  # rows per strip
-CHUNK = 8  # diagonals per in-place inner loop
+# Measured on this project's 480x480 maps (docs/benchmarks.md, "Kernels"): strips of 16 rows beat
+# 8, 12, 24, 32 and 48 by 1.1x to 1.8x; chunks of 4 to 32 diagonals differ by 10% at most.
+STRIP = 16  # rows per strip
+CHUNK = 16  # diagonals per in-place inner loop (fewer on a grid too narrow for them)
 
 
 def _shear(x: jnp.ndarray, diagonals) -> jnp.ndarray:
@@ -68,6 +70,7 @@ def solve_strips(cost: jnp.ndarray, field: jnp.ndarray, tol: float, max_iters: i
     n = -(-h // s_rows)
     r_rows = s_rows + 2  # a strip with the row above and the row below
     width = w + r_rows + 1  # sheared strip
+    chunk_cols = min(CHUNK, width - 2)
     pad_rows = ((1, n * s_rows + 1 - h), (0, 0))
     sources = field == 0
     field = jnp.pad(field, pad_rows, constant_values=BIG)
@@ -110,19 +113,19 @@ def solve_strips(cost: jnp.ndarray, field: jnp.ndarray, tol: float, max_iters: i
 
         def more(carry):
             a_s, q0, started = carry
-            done = jnp.clip(jnp.where(ascending, q0 - CHUNK, q0 + 1), 1, width - 1 - CHUNK)
-            changed = jnp.max(jax.lax.dynamic_slice(before, (1, done), (s_rows, CHUNK))
-                              - jax.lax.dynamic_slice(a_s, (1, done), (s_rows, CHUNK))) > tol
+            done = jnp.clip(jnp.where(ascending, q0 - chunk_cols, q0 + 1), 1, width - 1 - chunk_cols)
+            changed = jnp.max(jax.lax.dynamic_slice(before, (1, done), (s_rows, chunk_cols))
+                              - jax.lax.dynamic_slice(a_s, (1, done), (s_rows, chunk_cols))) > tol
             pending = jnp.where(ascending, q0 <= q_hi, q0 >= q_lo)
             return (q0 >= 1) & (q0 <= last_q) & (pending | (started & changed))
 
         def chunk(carry):
             a_s, q0, _ = carry
             a_s = jax.lax.fori_loop(
-                0, CHUNK,
+                0, chunk_cols,
                 lambda t, a: update_column(a, c_s, jnp.clip(q0 + step * t, 1, last_q), diagonals),
                 a_s)
-            return a_s, q0 + step * CHUNK, jnp.bool_(True)
+            return a_s, q0 + step * chunk_cols, jnp.bool_(True)
 
         start = jnp.where(ascending, q_lo, q_hi)
         return jax.lax.while_loop(more, chunk, (a_s, start, jnp.bool_(False)))[0]

@@ -234,7 +234,9 @@ def plan_step(
     inside = jnp.maximum(jnp.abs(r)[:, None], jnp.abs(r)[None, :]) <= radius
     target_local = target - agent + n
     sources = jnp.zeros_like(local_obstacle).at[target_local[0], target_local[1]].set(True)
-    local_field = eikonal_distance(inside & ~local_obstacle, sources, c, speed)
+    # The grid method: in the batched step (bench kernels, B = 64) 1.3 ms per episode against
+    # 2.2 ms with the strips, which win on larger maps.
+    local_field = eikonal_distance(inside & ~local_obstacle, sources, c, speed, method="grid")
 
     lookahead = jnp.maximum(params.stg_lookahead / c, 1.0)
     stg_local, reachable = short_term_goal(local_field, lookahead)
