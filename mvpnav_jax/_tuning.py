@@ -20,8 +20,9 @@ scale (fused values range over orders of magnitude between explore and find stag
 ``tau -> 0`` ``p`` tends to the planner's argmax (:func:`soft_midterm_goal` with a relative
 temperature). A decision's loss is ``sum_j p_j cost_j``, each cell's cost given by the caller:
 ``mvpnav tune``
-uses the detour of going through cell j, ``(D(agent, j) + D(j, goal)) / D(agent, goal) - 1`` on
-the true navigable map (privileged, offline only).
+uses one minus the progress rate of a midterm goal at cell j,
+``1 - (D(agent, goal) - D(j, goal)) / D(agent, j)`` on the true navigable map (privileged,
+offline only; ``eval.tune.decision_data``).
 
 The parameters are optimised unconstrained: each tuned value is
 ``lo * (hi / lo) ** sigmoid(u)`` between its bounds (``TUNING_BOUNDS``): positive, log-uniform in

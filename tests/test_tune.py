@@ -86,8 +86,47 @@ def test_the_objective_equals_numpy_and_the_argmax_is_the_recorded_g_mid(rows):
     np.testing.assert_allclose(hard, [r.chosen_cost for r in order], rtol=1e-6)
     for r, s in zip(order, soft):  # numpy, float64, entity by entity
         assert s == pytest.approx(ref.soft_goal_cost(r, base, 0.05), rel=1e-3, abs=1e-6)
-    assert min(soft) >= -0.05 and max(soft) > 0.0  # detours, a cell's rounding aside
+    assert min(soft) >= -0.05 and max(soft) > 0.0  # costs, a cell's rounding aside
     assert {len(g.entities.valid[0]) for g in groups} <= {4, 8, 16, 32}
+
+
+def test_a_cells_cost_is_one_minus_its_progress_rate_on_scikit_fmm_geodesics(rows):
+    """progress_j = 1 - (D(agent, goal) - D(j, goal)) / D(agent, j), with D scikit-fmm's on the
+    house's true navigable map, in [0, 2] by the triangle inequality; the detour is
+    (D(agent, j) + D(j, goal)) / D(agent, goal) - 1."""
+    from .test_episodes import skfmm_field
+
+    rows_, _, catalog, found = rows
+    record, path = found[0]
+    scene = catalog.load(catalog.index(record["scene_id"]))
+    c = scene.grid.cell_size
+    to_goal = skfmm_field(scene, record["object_category"])
+    mine = [r for r in rows_ if r.key == f"{record['scene_id']}/{record['episode_id']}"]
+    detours = prepare_episode(load_decisions(path), scene, record["scene_id"], 1.0, Counter(),
+                              objective="detour")
+    assert mine and len(detours) == len(mine)
+    for r, detour in zip(mine, detours):
+        start = np.zeros(scene.grid.shape, bool)
+        start[int(r.pose[1] / c), int(r.pose[0] / c)] = True
+        from_agent = ref.travel_time(scene.navigable, start, c, order=1)
+        i, j = (r.xy[:, ::-1] / c).astype(int).T
+        inside = (i < scene.grid.shape[0]) & (j < scene.grid.shape[1])  # the map is padded
+        d0 = to_goal[start][0]
+        want = np.full(len(i), np.inf)
+        with np.errstate(invalid="ignore"):  # unreachable: inf / inf = nan, not finite either
+            want[inside] = 1 - (d0 - to_goal[i[inside], j[inside]]) / from_agent[i[inside],
+                                                                                 j[inside]]
+        reach = np.isfinite(want)
+        assert reach.any()
+        np.testing.assert_allclose(r.cost[reach], want[reach], rtol=1e-3, atol=1e-3)
+        d = np.full(len(i), np.inf)
+        d[inside] = (from_agent[i[inside], j[inside]] + to_goal[i[inside], j[inside]]) / d0 - 1
+        np.testing.assert_allclose(detour.cost[reach], d[reach], rtol=1e-3, atol=1e-3)
+        # a cell the truth says is unreachable costs the decision's worst reachable live cell
+        # (of the whole map: the row holds every second row and column)
+        assert np.all(r.cost[~reach] == r.cost[~reach].max())
+        assert np.all(r.cost[~reach] >= r.cost[reach].max())
+        assert r.cost.min() >= -0.02 and r.cost.max() <= 2.02
 
 
 def test_the_gradient_matches_finite_differences(rows):
@@ -114,6 +153,23 @@ def test_the_gradient_matches_finite_differences(rows):
     assert checked >= 6
 
 
+def test_fixed_parameters_keep_their_values_while_the_others_move(rows):
+    from eval.tune.optimise import fit
+
+    rows_, cfg, _, _ = rows
+    base = planner_params(cfg)
+    groups = stack_rows(rows_)
+    result = fit(groups, groups, base, steps=3, learning_rate=0.05, temperature=0.05,
+                 fixed=("k_obstacle", "sigma_min"))
+    start, end = result["params"][0], result["params"][-1]
+    for name in ("k_obstacle", "sigma_min"):
+        assert end[name] == start[name] == pytest.approx(float(getattr(base, name)), rel=1e-5)
+    assert sum(end[n] != start[n] for n in mj.TUNED) >= 4
+    with pytest.raises(ValueError, match="cannot fix min_speed: not a tuned parameter"):
+        fit(groups, groups, base, steps=1, learning_rate=0.05, temperature=0.05,
+            fixed=("min_speed",))
+
+
 def test_parameters_outside_the_bounds_are_an_error_naming_them():
     with pytest.raises(ValueError, match="eta_explored = 2"):
         mj.unconstrain_params(mj.PlannerParams(eta_explored=2.0))
@@ -125,14 +181,16 @@ def test_parameters_outside_the_bounds_are_an_error_naming_them():
     assert float(p.sigma_min) == pytest.approx(math.sqrt(lo * hi), rel=1e-4)  # the middle
 
 
-def test_mvpnav_tune_writes_a_loadable_config_and_checks_it_on_held_out_houses(decided, tmp_path,
-                                                                               capsys):
+def test_mvpnav_tune_writes_a_loadable_config_and_checks_it_on_held_out_houses(decided, rows,
+                                                                               tmp_path, capsys):
     from eval.run import cli
 
     run_dir, _ = decided
     out = tmp_path / "tune"
-    rc = cli.main(["tune", "--from-run", str(run_dir), "--scenes", "procedural:5", "--steps",
-                   "3", "--check-episodes", "2", "--out", str(out), *[
+    # the run given twice: its decisions pooled twice over
+    rc = cli.main(["tune", "--from-run", str(run_dir), "--from-run", str(run_dir), "--scenes",
+                   "procedural:5", "--steps", "3", "--check-episodes", "2", "--fixed",
+                   "k_obstacle,eta_explored", "--out", str(out), *[
                        q for q in DECIDE if not q.startswith(("run.", "agent.trajectory"))]])
     assert rc == 0, capsys.readouterr().err[-2000:]
     result = json.loads((out / "tune.json").read_text())
@@ -141,6 +199,9 @@ def test_mvpnav_tune_writes_a_loadable_config_and_checks_it_on_held_out_houses(d
     assert set(result["houses"]["train"] + result["houses"]["validation"]) == {
         "procedural_0", "procedural_1", "procedural_2"}
     assert "privileged" in result["objective"]["note"]
+    assert result["decisions"]["train"] + result["decisions"]["validation"] == 2 * len(rows[0])
+    assert result["optimiser"]["fixed"] == ["k_obstacle", "eta_explored"]
+    assert result["params_after"]["eta_explored"] == pytest.approx(0.5, rel=1e-5)
     tuned = load_config(out / "tuned.yaml")
     after = result["params_after"]
     assert tuned.planner.sigma_theta_deg == pytest.approx(math.degrees(after["sigma_theta"]),

@@ -216,9 +216,16 @@ def _parser() -> argparse.ArgumentParser:
     tn.add_argument("--temperature", type=float, default=0.05,
                     help="the soft goal's temperature, relative to each decision's best value "
                          "(default: %(default)s)")
-    tn.add_argument("--from-run", type=Path, default=None, metavar="DIR0",
+    tn.add_argument("--objective", choices=("progress", "detour"), default="progress",
+                    help="a cell's cost in hindsight: 1 - the progress rate to the goal of a "
+                         "midterm goal there, or the detour through it (default: %(default)s)")
+    tn.add_argument("--fixed", default="k_obstacle", metavar="NAMES",
+                    help="parameters kept at the config's values, comma-separated ('' for "
+                         "none; default: %(default)s, which also shapes the path)")
+    tn.add_argument("--from-run", type=Path, action="append", default=[], metavar="DIR0",
                     help="learn from the decisions of this earlier run (mvpnav eval ... "
-                         "run.record_decisions=true) instead of collecting them")
+                         "run.record_decisions=true) instead of collecting them; repeat it to "
+                         "pool several runs")
     tn.add_argument("--no-check", action="store_true", help="skip the closed-loop check")
     tn.add_argument("--batch-size", type=int, help="episode slots simulated at once")
     tn.add_argument("--ray", metavar="CLUSTER", help="run the episodes on Ray (as mvpnav eval)")
@@ -446,9 +453,11 @@ def _tune(args: argparse.Namespace) -> int:
     out = args.out
     args.out, args.episodes_file = None, None
     cfg = _load_run_config(args)
-    result = run_tune(cfg, out=out, steps=args.steps, from_run=args.from_run,
+    result = run_tune(cfg, out=out, steps=args.steps, from_runs=args.from_run,
                       check_episodes=args.check_episodes, learning_rate=args.learning_rate,
-                      temperature=args.temperature, check=not args.no_check)
+                      temperature=args.temperature, objective=args.objective,
+                      fixed=[n.strip() for n in args.fixed.split(",") if n.strip()],
+                      check=not args.no_check)
     before, after = result["params_before"], result["params_after"]
     print(f"{result['decisions']['train']} training and {result['decisions']['validation']} "
           f"validation decisions; validation loss {result['validation_loss'][0]:.4f} -> "

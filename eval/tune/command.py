@@ -6,11 +6,13 @@ decisions, then checked in closed loop on houses the tuning never saw.
    validation.
 2. **Decisions.** ``--episodes`` episodes sampled on the tuning houses
    (``DIR/episodes/tune.json.gz``) run with ``run.record_decisions=true`` into ``DIR/collect``;
-   ``--from-run DIR0`` reads an earlier run's decisions instead (its houses are then the tuning
-   houses, the others of ``--scenes`` the held-out ones).
+   ``--from-run DIR0`` (repeatable) reads earlier runs' decisions instead (their houses are
+   then the tuning houses, the others of ``--scenes`` the held-out ones): a run of parameters
+   tuned before adds the states those parameters visit (a DAgger round).
 3. **Objective** (``eval.tune.decision_data``, ``mvpnav_jax.tuning_loss``): each decision's soft
-   midterm goal and the detour of going there, on the true navigable map (privileged
-   information, used offline only; the agent never reads it).
+   midterm goal and the cost of going there (``--objective``: one minus its progress rate to
+   the goal, or the detour), on the true navigable map (privileged information, used offline
+   only; the agent never reads it). ``--fixed`` parameters keep the config's values.
 4. **Optimisation** (``eval.tune.optimise``): Adam, full batch, ``--steps`` steps; the
    parameters of the step with the lowest validation loss are kept.
 5. **Outputs.** ``DIR/tuned.yaml`` (the given config with the tuned ``planner.*`` values:
@@ -32,6 +34,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import yaml
@@ -39,7 +42,7 @@ import yaml
 from eval.agent.decision_records import load_decisions
 from eval.run.config import EvalConfig, apply_overrides, config_to_dict, planner_params
 from eval.run.output_folder import hold
-from eval.tune.decision_data import prepare_episode, run_decisions, stack_rows
+from eval.tune.decision_data import OBJECTIVES, prepare_episode, run_decisions, stack_rows
 from eval.tune.optimise import fit
 from mvpnav_jax import TUNED, TUNING_BOUNDS
 
@@ -50,6 +53,10 @@ PRIVILEGED_NOTE = ("The tuning objective reads the houses' true navigable maps a
                    "agent never reads them, in the collection runs or the check.")
 DEFAULT_TEMPERATURE = 0.05
 DEFAULT_LEARNING_RATE = 0.05
+# k_obstacle also sets the front speed of the Eikonal solves the agent's path follows
+# (hazard_speed in mvpnav_jax/_lowlevel.py), which the objective does not see: lowered, it
+# scored well on goals and ran the agent into walls (docs/tuning.md)
+DEFAULT_FIXED = ("k_obstacle",)
 
 
 def split_houses(names: list[str], seed: int) -> tuple[list[str], list[str], list[str]]:
@@ -93,12 +100,17 @@ def _records(folder: Path) -> list[dict]:
             if line.strip()]
 
 
-def _rows(run_dir: Path, catalog, houses: set, radius: float, log) -> tuple[list, Counter]:
-    """The tuning rows of every recorded decision of ``run_dir`` in ``houses``."""
-    found, missing = run_decisions(run_dir)
-    if missing:
-        print(f"mvpnav tune: {len(missing)} finished episodes of {run_dir} have no decisions "
-              f"(run before run.record_decisions was on?), e.g. {missing[0]}", file=log)
+def _rows(run_dirs: list[Path], catalog, houses: set, radius: float, objective: str,
+          log) -> tuple[list, Counter]:
+    """The tuning rows of every recorded decision of ``run_dirs`` in ``houses``."""
+    found = []
+    for run_dir in run_dirs:
+        got, missing = run_decisions(run_dir)
+        found += got
+        if missing:
+            print(f"mvpnav tune: {len(missing)} finished episodes of {run_dir} have no "
+                  f"decisions (run before run.record_decisions was on?), e.g. {missing[0]}",
+                  file=log)
     rows, skipped, scenes = [], Counter(), {}
     for record, path in sorted(found, key=lambda f: f[0]["scene_id"]):
         name = record["scene_id"]
@@ -107,14 +119,15 @@ def _rows(run_dir: Path, catalog, houses: set, radius: float, log) -> tuple[list
         if name not in scenes:
             scenes.clear()  # one house at a time
             scenes[name] = catalog.load(catalog.index(name))
-        rows += prepare_episode(load_decisions(path), scenes[name], name, radius, skipped)
+        rows += prepare_episode(load_decisions(path), scenes[name], name, radius, skipped,
+                                objective=objective)
     return rows, skipped
 
 
-def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_run: Path | None = None,
+def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_runs: Sequence[Path] = (),
              check_episodes: int | None = None, learning_rate: float = DEFAULT_LEARNING_RATE,
-             temperature: float = DEFAULT_TEMPERATURE, check: bool = True,
-             stream=None) -> dict:
+             temperature: float = DEFAULT_TEMPERATURE, objective: str = "progress",
+             fixed: Sequence[str] = DEFAULT_FIXED, check: bool = True, stream=None) -> dict:
     """Tune ``cfg``'s planner (module docstring); returns ``tune.json``'s content.
 
     Args:
@@ -122,7 +135,9 @@ def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_run: Path | N
         and the collection's episodes).
       out: the tuning's folder.
       steps: Adam steps; learning_rate, temperature: the optimiser's and the objective's.
-      from_run: an earlier run with ``run.record_decisions=true`` to learn from instead.
+      objective: a decision cell's cost, a key of ``OBJECTIVES``.
+      from_runs: earlier runs with ``run.record_decisions=true`` to learn from instead.
+      fixed: parameters kept at ``cfg``'s values.
       check_episodes: episodes of the closed-loop check (default ``run.episodes``).
       check: run the closed-loop check.
 
@@ -133,12 +148,12 @@ def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_run: Path | N
     """
     stream = sys.stderr if stream is None else stream
     with hold(out):
-        return _tune(cfg, Path(out), steps, from_run, check_episodes, learning_rate,
-                     temperature, check, stream)
+        return _tune(cfg, Path(out), steps, [Path(d) for d in from_runs], check_episodes,
+                     learning_rate, temperature, objective, tuple(fixed), check, stream)
 
 
-def _tune(cfg: EvalConfig, out: Path, steps, from_run, check_episodes, learning_rate,
-          temperature, check, stream) -> dict:
+def _tune(cfg: EvalConfig, out: Path, steps, from_runs, check_episodes, learning_rate,
+          temperature, objective, fixed, check, stream) -> dict:
     """``run_tune``, its folder held."""
     from eval.run.config import protocol_of
     from eval.run.episode_commands import generate
@@ -151,7 +166,7 @@ def _tune(cfg: EvalConfig, out: Path, steps, from_run, check_episodes, learning_
     names = catalog.names()
     radius = protocol_of(cfg).view_point_radius
     timings = {}
-    if from_run is None:
+    if not from_runs:
         train, val, held = split_houses(names, run.seed)
         tune_file = out / "episodes" / "tune.json.gz"
         if not tune_file.exists():
@@ -160,34 +175,36 @@ def _tune(cfg: EvalConfig, out: Path, steps, from_run, check_episodes, learning_
         _run(cfg, out / "collect", [f"run.episodes_file={tune_file}",
                                    "run.record_decisions=true"], stream)
         timings["collect_s"] = time.perf_counter() - t
-        decisions_dir = out / "collect"
+        decision_dirs = [out / "collect"]
     else:
-        decisions_dir = Path(from_run)
-        if not (decisions_dir / "episodes.jsonl").exists():
-            raise FileNotFoundError(f"--from-run {decisions_dir}: no episodes.jsonl there")
-        used = sorted({r["scene_id"] for r in _records(decisions_dir) if r["episode_id"] != "-"}
-                      & set(names))
+        decision_dirs = from_runs
+        for d in decision_dirs:
+            if not (d / "episodes.jsonl").exists():
+                raise FileNotFoundError(f"--from-run {d}: no episodes.jsonl there")
+        used = sorted({r["scene_id"] for d in decision_dirs for r in _records(d)
+                       if r["episode_id"] != "-"} & set(names))
         if len(used) < 2:
-            raise ValueError(f"--from-run {decisions_dir}: its episodes cover {len(used)} of "
-                             f"--scenes {run.scenes!r}'s houses; tuning needs 2 (train and "
-                             "validation)")
+            raise ValueError(f"--from-run {', '.join(map(str, decision_dirs))}: the episodes "
+                             f"cover {len(used)} of --scenes {run.scenes!r}'s houses; tuning "
+                             "needs 2 (train and validation)")
         order = [used[k] for k in np.random.default_rng(run.seed).permutation(len(used))]
         nval = max(1, len(used) // 5)
         train, val = sorted(order[nval:]), sorted(order[:nval])
         held = sorted(set(names) - set(used))
     t = time.perf_counter()
-    every, skipped = _rows(decisions_dir, catalog, set(train + val), radius, stream)
+    every, skipped = _rows(decision_dirs, catalog, set(train + val), radius, objective, stream)
     rows = {}
     for part, houses in (("train", train), ("validation", val)):
         rows[part] = [r for r in every if r.scene_id in set(houses)]
         if not rows[part]:
             raise ValueError(f"no usable decision on the {part} houses {houses} in "
-                             f"{decisions_dir} (left out: {dict(skipped) or 'none recorded'})")
+                             f"{', '.join(map(str, decision_dirs))} (left out: "
+                             f"{dict(skipped) or 'none recorded'})")
     timings["prepare_s"] = time.perf_counter() - t
     base = planner_params(cfg)
     train_cells, val_cells = stack_rows(rows["train"]), stack_rows(rows["validation"])
     result = fit(train_cells, val_cells, base, steps=steps, learning_rate=learning_rate,
-                 temperature=temperature)
+                 temperature=temperature, fixed=fixed)
     agree = _agreeing(base, rows["train"], train_cells) + _agreeing(base, rows["validation"],
                                                                     val_cells)
     best = result.pop("best")
@@ -200,11 +217,12 @@ def _tune(cfg: EvalConfig, out: Path, steps, from_run, check_episodes, learning_
         f"{steps} steps (validation, {len(val)} houses)\n"
         + yaml.safe_dump(tree, sort_keys=False))
     summary = {
-        "objective": {"cost": "(D(agent, cell) + D(cell, goal)) / D(agent, goal) - 1, true "
-                              "geodesic metres", "temperature": temperature,
+        "objective": {"name": objective, "cost": OBJECTIVES[objective][0],
+                      "temperature": temperature,
                       "softmax": "(Phi - Phi_max) / (temperature * Phi_max) over live cells",
                       "note": PRIVILEGED_NOTE},
         "optimiser": {"name": "adam", "learning_rate": learning_rate, "steps": steps,
+                      "fixed": list(fixed),
                       "bounds": {n: list(TUNING_BOUNDS[n]) for n in TUNED}},
         "houses": {"train": train, "validation": val, "held_out": held},
         "decisions": {"train": len(rows["train"]), "validation": len(rows["validation"]),

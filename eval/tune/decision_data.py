@@ -4,14 +4,20 @@ Each decision whose midterm goal came from the value map's argmax (not an approa
 kept goal, and with a goal at all) becomes one row: the distance transforms of its maps (the
 planner's own ``distance_transform``, computed once), its live cells (known free, ahead of the
 agent, at least ``min_goal_distance`` away: where ``Phi_total`` can be positive), its entities
-and pose, and each cell's cost, the detour of a midterm goal there::
+and pose, and each cell's cost (``OBJECTIVES``): by default one minus the progress rate of a
+midterm goal there, or the detour through it::
 
-    cost_j = (D(agent, j) + D(j, goal)) / D(agent, goal) - 1
+    progress_j = 1 - (D(agent, goal) - D(j, goal)) / D(agent, j)      in [0, 2]
+    detour_j = (D(agent, j) + D(j, goal)) / D(agent, goal) - 1 = D(agent, j) / D(agent, goal)
+               * progress_j
 
 ``D`` geodesic metres on the house's true navigable map and ``goal`` the nearest view point of the
-episode's goal category. This is privileged information, read here from the simulator's house for
-offline tuning only; the agent never sees it. A live cell the truth says is not navigable (a
-perception error) costs as much as the decision's worst reachable live cell.
+episode's goal category; both are 0 on a shortest path. SPL is the distance gained over the path
+walked, so a stage's progress rate is its share of SPL whatever its length; the detour also
+weighs a cell by its distance, which favours short hops. This is privileged information, read
+here from the simulator's house for offline tuning only; the agent never sees it. A live cell
+the truth says is not navigable (a perception error) costs as much as the decision's worst
+reachable live cell.
 
 A row keeps its live cells only (nothing else enters the objective), as flat arrays; the rows are
 stacked into ``mvpnav_jax.DecisionCells`` by their number of live cells (a group per power of two,
@@ -35,7 +41,8 @@ from eval.run.scheduler import record_key
 from eval.world.episodes import geodesic_distance, goal_distance_field
 from mvpnav_jax import DecisionCells, Entities, distance_transform, frontier_mask
 
-__all__ = ["TuneRow", "prepare_episode", "stack_rows", "stacked_order", "run_decisions"]
+__all__ = ["OBJECTIVES", "TuneRow", "prepare_episode", "stack_rows", "stacked_order",
+           "run_decisions"]
 
 _ENTITY = ("center", "extent", "score", "explored", "valid")
 
@@ -44,12 +51,14 @@ _ENTITY = ("center", "extent", "score", "explored", "valid")
 class TuneRow:
     """One decision's live cells (numpy, f32[L] each; ``xy`` f32[L, 2] in the map frame), its
     entities (``Entities`` fields, the valid first) and exploration gate, and where it comes
-    from. ``chosen_cost`` is the cost of the midterm goal the episode chose (the objective's
-    hard cost at the recorded parameters is it, when its argmax is the planner's)."""
+    from. ``pose`` f32[3] is the agent's (x, y, yaw) in the map frame; ``chosen_cost`` is the
+    cost of the midterm goal the episode chose (the objective's hard cost at the recorded
+    parameters is it, when its argmax is the planner's)."""
 
     key: str
     scene_id: str
     stage: int
+    pose: np.ndarray
     xy: np.ndarray
     d_frontier: np.ndarray
     d_obstacle: np.ndarray
@@ -79,11 +88,30 @@ def _distances(obstacle, unknown, cell):
 STRIDE = 2
 
 
+def _progress(from_agent, to_goal, d0):
+    reach = np.isfinite(from_agent) & np.isfinite(to_goal)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = (d0 - to_goal) / from_agent
+    return np.where(reach, 1.0 - rate, np.inf)
+
+
+# name: (formula, cost f32[H, W] from the true geodesic metres agent -> cell, cell -> goal and
+# agent -> goal); module docstring
+OBJECTIVES = {
+    "progress": ("1 - (D(agent, goal) - D(cell, goal)) / D(agent, cell), true geodesic metres",
+                 _progress),
+    "detour": ("(D(agent, cell) + D(cell, goal)) / D(agent, goal) - 1, true geodesic metres",
+               lambda from_agent, to_goal, d0: (from_agent + to_goal) / d0 - 1.0),
+}
+
+
 def prepare_episode(dec: Decisions, scene, scene_id: str, view_point_radius: float,
-                    skipped: Counter, stride: int = STRIDE) -> list[TuneRow]:
+                    skipped: Counter, stride: int = STRIDE,
+                    objective: str = "progress") -> list[TuneRow]:
     """The rows of one episode's decisions (``load_decisions``) in its house ``scene``; the
     decisions left out are counted in ``skipped`` by reason. A row's cells are its live cells on
-    every ``stride``-th row and column, and the cell of the recorded g_mid."""
+    every ``stride``-th row and column, and the cell of the recorded g_mid; their costs are
+    ``OBJECTIVES[objective]``'s."""
     a = dec.arrays
     if not np.allclose(dec.corner, scene.grid.origin, atol=1e-4) or \
             not math.isclose(dec.cell_size, scene.grid.cell_size):
@@ -129,7 +157,7 @@ def prepare_episode(dec: Decisions, scene, scene_id: str, view_point_radius: flo
         start = np.zeros((H, W), bool)
         start[i, j] = True
         from_agent = geodesic_distance(truth, start, c)
-        cost = (from_agent + to_goal) / d0 - 1.0
+        cost = OBJECTIVES[objective][1](from_agent, to_goal, d0)
         finite = live & np.isfinite(cost)
         if not finite.any():
             skipped["no live cell is truly reachable"] += 1
@@ -141,7 +169,7 @@ def prepare_episode(dec: Decisions, scene, scene_id: str, view_point_radius: flo
         r, q = np.nonzero(live & (lattice | chosen))  # row-major: the planner's tie order
         order = np.argsort(~a["entity_valid"][k], kind="stable")  # the valid first
         rows.append(TuneRow(
-            dec.key, scene_id, int(a["stage"][k]),
+            dec.key, scene_id, int(a["stage"][k]), pose,
             np.stack([xs[q], ys[r]], -1).astype(np.float32), d_f[r, q], d_o[r, q], d_u[r, q],
             bearing[r, q].astype(np.float32), cost[r, q],
             {n: a[f"entity_{n}"][k][order] for n in _ENTITY}, float(a["explore"][k]),

@@ -37,10 +37,17 @@ def mean_costs(u: dict, base: PlannerParams, groups: Sequence[DecisionCells],
     return soft / count, hard / count
 
 
-def adam_step(base: PlannerParams, learning_rate: float, temperature: float):
+def adam_step(base: PlannerParams, learning_rate: float, temperature: float,
+              fixed: Sequence[str] = ()):
     """(step, u, state): the jitted ``step(u, state, groups) -> (u, state, loss)``, one Adam
-    update of the tuning loss over ``groups``, and where it starts (``base``' values)."""
-    opt = optax.adam(learning_rate)
+    update of the tuning loss over ``groups``, and where it starts (``base``' values). The
+    ``fixed`` parameters keep ``base``' values."""
+    unknown = sorted(set(fixed) - set(TUNED))
+    if unknown:
+        raise ValueError(f"cannot fix {', '.join(unknown)}: not a tuned parameter (one of "
+                         f"{', '.join(TUNED)})")
+    opt = optax.partition({"tuned": optax.adam(learning_rate), "fixed": optax.set_to_zero()},
+                          {n: "fixed" if n in fixed else "tuned" for n in TUNED})
 
     @jax.jit
     def step(u, state, groups):
@@ -54,9 +61,9 @@ def adam_step(base: PlannerParams, learning_rate: float, temperature: float):
 
 def fit(train: Sequence[DecisionCells], validation: Sequence[DecisionCells],
         base: PlannerParams, *,
-        steps: int, learning_rate: float, temperature: float,
+        steps: int, learning_rate: float, temperature: float, fixed: Sequence[str] = (),
         on_step: Callable[[int, dict], None] | None = None) -> dict:
-    """Optimise ``base``'s tuned fields on ``train``, watching ``validation``.
+    """Optimise ``base``'s tuned fields but the ``fixed`` on ``train``, watching ``validation``.
 
     Returns:
       {"loss": training loss before each step, "validation_loss", "validation_hard_cost": the
@@ -64,7 +71,7 @@ def fit(train: Sequence[DecisionCells], validation: Sequence[DecisionCells],
       tuned values after each step, "best_step", "best": PlannerParams of the best step,
       "step_s": seconds per step (median), "compile_s"}
     """
-    step, u, state = adam_step(base, learning_rate, temperature)
+    step, u, state = adam_step(base, learning_rate, temperature, fixed)
     evaluate = jax.jit(lambda u, groups: mean_costs(u, base, groups, temperature))
     history = {"loss": [], "validation_loss": [], "validation_hard_cost": [], "params": []}
 
