@@ -85,18 +85,18 @@ def test_strips_match_skfmm_on_mazes_across_strip_borders(shape):
     np.testing.assert_allclose(got[fin], want[fin], rtol=1e-5, atol=1e-5)
 
 
-
 @pytest.mark.parametrize("shape", [(1, 1), (2, 3), (7, 2)])
 def test_strips_on_grids_narrower_than_a_chunk(shape):
     """A sheared strip narrower than CHUNK diagonals (a 1x1 map failed to trace)."""
     trav = np.ones(shape, bool)
-    trav.flat[-1] = shape[0] * shape[1] < 3
+    trav.flat[-1] = shape[0] * shape[1] < 3  # a blocked cell, unless that leaves no room
     src = np.zeros(shape, bool)
     src[0, 0] = True
     got, want = solve_with("strips", trav, src, 0.1), solve_with("grid", trav, src, 0.1)
     np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want))
     np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], atol=1e-6)
     assert got[0, 0] == 0 and np.isfinite(got).sum() == trav.sum()
+
 
 def test_close_to_skfmm_order2_on_houses(house_maps):
     rng = np.random.default_rng(1)
