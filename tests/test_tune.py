@@ -165,9 +165,14 @@ def test_fixed_parameters_keep_their_values_while_the_others_move(rows):
     for name in ("k_obstacle", "sigma_min"):
         assert end[name] == start[name] == pytest.approx(float(getattr(base, name)), rel=1e-5)
     assert sum(end[n] != start[n] for n in mj.TUNED) >= 4
+
+
+def test_a_name_to_fix_that_is_not_tuned_is_an_error_before_anything_runs(tmp_path):
+    from eval.tune.command import run_tune
+
     with pytest.raises(ValueError, match="cannot fix min_speed: not a tuned parameter"):
-        fit(groups, groups, base, steps=1, learning_rate=0.05, temperature=0.05,
-            fixed=("min_speed",))
+        run_tune(load_config(None, DECIDE), out=tmp_path / "tune", fixed=("min_speed",))
+    assert not (tmp_path / "tune").exists()
 
 
 def test_parameters_outside_the_bounds_are_an_error_naming_them():

@@ -43,7 +43,7 @@ from eval.agent.decision_records import load_decisions
 from eval.run.config import EvalConfig, apply_overrides, config_to_dict, planner_params
 from eval.run.output_folder import hold
 from eval.tune.decision_data import OBJECTIVES, prepare_episode, run_decisions, stack_rows
-from eval.tune.optimise import fit
+from eval.tune.optimise import check_fixed, fit
 from mvpnav_jax import TUNED, TUNING_BOUNDS
 
 __all__ = ["run_tune", "split_houses", "tuned_config", "PRIVILEGED_NOTE"]
@@ -142,11 +142,13 @@ def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_runs: Sequenc
       check: run the closed-loop check.
 
     Raises:
-      ValueError: too few houses, no usable decision, or planner values outside the bounds.
+      ValueError: too few houses, no usable decision, planner values outside the bounds, or a
+        ``fixed`` name that is not a tuned parameter.
       eval.run.output_folder.FolderInUse: another run writes into ``out`` (held for the
         whole tuning; each of its runs holds its own subfolder too).
     """
     stream = sys.stderr if stream is None else stream
+    check_fixed(fixed)  # before minutes of collection
     with hold(out):
         return _tune(cfg, Path(out), steps, [Path(d) for d in from_runs], check_episodes,
                      learning_rate, temperature, objective, tuple(fixed), check, stream)

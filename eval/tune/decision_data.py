@@ -89,6 +89,7 @@ STRIDE = 2
 
 
 def _progress(from_agent, to_goal, d0):
+    """1 - the progress rate; +inf where the cell or the goal is unreachable."""
     reach = np.isfinite(from_agent) & np.isfinite(to_goal)
     with np.errstate(invalid="ignore", divide="ignore"):
         rate = (d0 - to_goal) / from_agent

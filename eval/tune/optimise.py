@@ -20,7 +20,7 @@ import optax
 from mvpnav_jax import (TUNED, DecisionCells, PlannerParams, constrain_params, decision_costs,
                         tuning_loss, unconstrain_params)
 
-__all__ = ["fit", "mean_costs", "adam_step"]
+__all__ = ["fit", "mean_costs", "adam_step", "check_fixed"]
 
 
 def mean_costs(u: dict, base: PlannerParams, groups: Sequence[DecisionCells],
@@ -37,15 +37,20 @@ def mean_costs(u: dict, base: PlannerParams, groups: Sequence[DecisionCells],
     return soft / count, hard / count
 
 
+def check_fixed(fixed: Sequence[str]) -> None:
+    """Raises ValueError naming each of ``fixed`` that is not a tuned parameter."""
+    unknown = sorted(set(fixed) - set(TUNED))
+    if unknown:
+        raise ValueError(f"cannot fix {', '.join(unknown)}: not a tuned parameter (one of "
+                         f"{', '.join(TUNED)})")
+
+
 def adam_step(base: PlannerParams, learning_rate: float, temperature: float,
               fixed: Sequence[str] = ()):
     """(step, u, state): the jitted ``step(u, state, groups) -> (u, state, loss)``, one Adam
     update of the tuning loss over ``groups``, and where it starts (``base``' values). The
     ``fixed`` parameters keep ``base``' values."""
-    unknown = sorted(set(fixed) - set(TUNED))
-    if unknown:
-        raise ValueError(f"cannot fix {', '.join(unknown)}: not a tuned parameter (one of "
-                         f"{', '.join(TUNED)})")
+    check_fixed(fixed)
     opt = optax.partition({"tuned": optax.adam(learning_rate), "fixed": optax.set_to_zero()},
                           {n: "fixed" if n in fixed else "tuned" for n in TUNED})
 
