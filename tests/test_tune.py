@@ -167,11 +167,13 @@ def test_fixed_parameters_keep_their_values_while_the_others_move(rows):
     assert sum(end[n] != start[n] for n in mj.TUNED) >= 4
 
 
-def test_a_name_to_fix_that_is_not_tuned_is_an_error_before_anything_runs(tmp_path):
+def test_an_unknown_objective_or_name_to_fix_is_an_error_before_anything_runs(tmp_path):
     from eval.tune.command import run_tune
 
     with pytest.raises(ValueError, match="cannot fix min_speed: not a tuned parameter"):
         run_tune(load_config(None, DECIDE), out=tmp_path / "tune", fixed=("min_speed",))
+    with pytest.raises(ValueError, match="unknown objective 'nope'; known: progress, detour"):
+        run_tune(load_config(None, DECIDE), out=tmp_path / "tune", objective="nope")
     assert not (tmp_path / "tune").exists()
 
 

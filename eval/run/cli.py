@@ -216,7 +216,7 @@ def _parser() -> argparse.ArgumentParser:
     tn.add_argument("--temperature", type=float, default=0.05,
                     help="the soft goal's temperature, relative to each decision's best value "
                          "(default: %(default)s)")
-    tn.add_argument("--objective", choices=("progress", "detour"), default="progress",
+    tn.add_argument("--objective", default="progress",
                     help="a cell's cost in hindsight: 1 - the progress rate to the goal of a "
                          "midterm goal there, or the detour through it (default: %(default)s)")
     tn.add_argument("--fixed", default="k_obstacle", metavar="NAMES",

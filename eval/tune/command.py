@@ -142,13 +142,15 @@ def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_runs: Sequenc
       check: run the closed-loop check.
 
     Raises:
-      ValueError: too few houses, no usable decision, planner values outside the bounds, or a
-        ``fixed`` name that is not a tuned parameter.
+      ValueError: too few houses, no usable decision, planner values outside the bounds, an
+        unknown objective or a ``fixed`` name that is not a tuned parameter.
       eval.run.output_folder.FolderInUse: another run writes into ``out`` (held for the
         whole tuning; each of its runs holds its own subfolder too).
     """
     stream = sys.stderr if stream is None else stream
     check_fixed(fixed)  # before minutes of collection
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {objective!r}; known: {', '.join(OBJECTIVES)}")
     with hold(out):
         return _tune(cfg, Path(out), steps, [Path(d) for d in from_runs], check_episodes,
                      learning_rate, temperature, objective, tuple(fixed), check, stream)

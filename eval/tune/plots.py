@@ -17,8 +17,6 @@ def plot_tuning(path: str | Path, summary: dict) -> Path:
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12.0, 4.2))
     steps = range(1, len(summary["loss"]) + 1)
-    cost = {"progress": "1 - progress rate", "detour": "detour ratio - 1"}[
-        summary["objective"]["name"]]
     ax.plot(steps, summary["loss"], label="training loss (the soft goal's cost)")
     ax.plot(range(len(summary["validation_loss"])), summary["validation_loss"],
             label="validation loss")
@@ -27,7 +25,7 @@ def plot_tuning(path: str | Path, summary: dict) -> Path:
     best = summary["best_step"]
     ax.axvline(best, color="grey", lw=0.8)
     ax.set_xlabel("step")
-    ax.set_ylabel(f"mean {cost}")
+    ax.set_ylabel(f"mean cost ({summary['objective']['name']})")
     ax.set_title(f"losses (kept: step {best})")
     ax.legend(fontsize=8)
     start = summary["params"][0]
