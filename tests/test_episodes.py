@@ -161,6 +161,22 @@ def test_view_points_of_tiny_and_absent_objects():
         E.view_points(scene, "plant", -1.0)
 
 
+def test_sight_cells_see_the_goal_through_doors_not_walls():
+    """The bed (6.8, 2) in the bedroom; the door to the living room spans y in [1.5, 2.5] on
+    x = 5. Hand-worked lines of sight."""
+    scene = house()
+    seen = E.sight_cells(scene, "bed", 5.0)
+    assert not np.any(seen & ~scene.navigable)
+    for x, y in [(5.5, 0.5), (7.5, 3.5), (4.5, 2.0), (1.0, 2.0), (3.0, 2.2)]:
+        assert seen[cell_of(scene, x, y)], (x, y)  # the bedroom, and the door's cone
+    for x, y in [(4.5, 0.5), (4.5, 3.5), (1.0, 5.0), (4.0, 5.5)]:
+        assert not seen[cell_of(scene, x, y)], (x, y)  # walls between, the closet
+    assert not E.sight_cells(scene, "bed", 4.0)[cell_of(scene, 1.0, 2.0)]  # 4.8 m from its box
+    assert not E.sight_cells(scene, "stool", 5.0).any()  # absent
+    with pytest.raises(KeyError, match="unknown category"):
+        E.sight_cells(scene, "spaceship", 5.0)
+
+
 # ---------------------------------------------------------------------------------- geodesics
 
 

@@ -129,6 +129,42 @@ def test_a_cells_cost_is_one_minus_its_progress_rate_on_scikit_fmm_geodesics(row
         assert r.cost.min() >= -0.02 and r.cost.max() <= 2.02
 
 
+def test_the_sight_objective_is_the_progress_rate_to_where_the_goal_is_seen(rows):
+    """The same rate on scikit-fmm geodesics, to ``sight_cells`` instead of the view points; a
+    decision taken where the goal can be seen already is left out."""
+    from eval.world.episodes import sight_cells
+
+    rows_, _, catalog, found = rows
+    checked = 0
+    for record, path in found:
+        scene = catalog.load(catalog.index(record["scene_id"]))
+        c = scene.grid.cell_size
+        seen = sight_cells(scene, record["object_category"], 3.0)
+        to_seen = ref.travel_time(scene.navigable, seen, c, order=1)
+        skipped = Counter()
+        dec = load_decisions(path)
+        sight = prepare_episode(dec, scene, record["scene_id"], 1.0, skipped,
+                                objective="sight", sight_range=3.0)
+        for r in sight:
+            start = np.zeros(scene.grid.shape, bool)
+            start[int(r.pose[1] / c), int(r.pose[0] / c)] = True
+            assert not seen[start][0]
+            from_agent = ref.travel_time(scene.navigable, start, c, order=1)
+            i, j = (r.xy[:, ::-1] / c).astype(int).T
+            inside = (i < scene.grid.shape[0]) & (j < scene.grid.shape[1])
+            want = np.full(len(i), np.inf)
+            with np.errstate(invalid="ignore"):
+                want[inside] = 1 - (to_seen[start][0] - to_seen[i[inside], j[inside]]) / \
+                    from_agent[i[inside], j[inside]]
+            reach = np.isfinite(want)
+            np.testing.assert_allclose(r.cost[reach], want[reach], rtol=1e-3, atol=1e-3)
+            checked += 1
+        at_target = sum(n for why, n in skipped.items() if "(sight) already" in why)
+        poses = dec.arrays["pose"][~dec.arrays["use_goal"] & dec.arrays["has_goal"]]
+        assert at_target == sum(seen[int(p[1] / c), int(p[0] / c)] for p in poses)
+    assert checked >= 3
+
+
 def test_the_gradient_matches_finite_differences(rows):
     rows_, cfg, _, _ = rows
     base = planner_params(cfg)
@@ -172,7 +208,8 @@ def test_an_unknown_objective_or_name_to_fix_is_an_error_before_anything_runs(tm
 
     with pytest.raises(ValueError, match="cannot fix min_speed: not a tuned parameter"):
         run_tune(load_config(None, DECIDE), out=tmp_path / "tune", fixed=("min_speed",))
-    with pytest.raises(ValueError, match="unknown objective 'nope'; known: progress, detour"):
+    with pytest.raises(ValueError,
+                       match="unknown objective 'nope'; known: progress, sight, detour"):
         run_tune(load_config(None, DECIDE), out=tmp_path / "tune", objective="nope")
     assert not (tmp_path / "tune").exists()
 
@@ -239,3 +276,40 @@ def test_decisions_show_lists_an_episode_and_draws_a_decision_planned_again(deci
     assert "g_mid equals the recorded one" in out and figure.stat().st_size > 10_000
     assert cli.main(["decisions", "show", str(run_dir), "nowhere/0"]) == 2
     assert "no decisions of episode 'nowhere/0'" in capsys.readouterr().err
+
+
+def test_decisions_summary_counts_turn_backs_and_steps_before_the_goal_is_seen(monkeypatch,
+                                                                               capsys):
+    """Hand-worked: an episode that walks +x, turns back at its third stage, then sees the goal
+    at step 40; another that never sees it."""
+    import types
+
+    import eval.tune.decision_data as dd
+    from eval.run import cli, decision_commands
+
+    def arrays(modes, steps, poses, goals, use_goal):
+        return {"mode": np.array(modes), "step": np.array(steps),
+                "pose": np.array([[x, y, 0.0] for x, y in poses], np.float32),
+                "g_mid": np.array(goals, np.float32), "use_goal": np.array(use_goal),
+                "has_goal": np.ones(len(modes), bool)}
+
+    episodes = {
+        "a": arrays(["explore", "explore", "explore", "find"], [12, 20, 30, 40],
+                    [(0, 0), (1, 0), (2, 0), (1.5, 0)], [(1, 0), (2, 0), (1, 0.5), (3, 3)],
+                    [False, False, False, True]),
+        "b": arrays(["explore", "explore"], [12, 20], [(0, 0), (0.1, 0)], [(0.1, 0), (-1, 0)],
+                    [False, False]),
+    }
+    found = [({"success": 1.0, "spl": 0.5}, "a"), ({"success": 0.0, "spl": 0.0}, "b")]
+    monkeypatch.setattr(dd, "run_decisions", lambda run_dir: (found, []))
+    monkeypatch.setattr(decision_commands, "load_decisions",
+                        lambda key: types.SimpleNamespace(arrays=episodes[key]))
+    s = decision_commands.exploration_stats("run")
+    assert s["decisions"] == {"argmax": 5, "given": 1} and s["modes"] == {"explore": 5, "find": 1}
+    assert s["seen"] == 1 and s["steps_before_seen"] == {"mean": 40.0, "median": 40.0}
+    # a's stages 1 (ahead) and 2 (behind) count; b moved 0.1 m only
+    assert s["stage_pairs"] == 2 and s["turn_backs"] == 0.5
+    assert s["success"] == 0.5 and s["spl"] == 0.25
+    assert cli.main(["decisions", "summary", "run"]) == 0
+    assert "| run | 2 | 50.0 | 25.0 | 5 / 1 / 0 | 1 | 40.0, 40 | 50.0% of 2 |" in \
+        capsys.readouterr().out

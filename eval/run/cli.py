@@ -217,8 +217,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="the soft goal's temperature, relative to each decision's best value "
                          "(default: %(default)s)")
     tn.add_argument("--objective", default="progress",
-                    help="a cell's cost in hindsight: 1 - the progress rate to the goal of a "
-                         "midterm goal there, or the detour through it (default: %(default)s)")
+                    help="a cell's cost in hindsight: 1 - the progress rate of a midterm goal "
+                         "there to the goal (progress) or to where the goal is seen (sight), or "
+                         "the detour through it (detour) (default: %(default)s)")
     tn.add_argument("--fixed", default="k_obstacle", metavar="NAMES",
                     help="parameters kept at the config's values, comma-separated ('' for "
                          "none; default: %(default)s, which also shapes the path)")
@@ -243,6 +244,10 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--stage", type=int, default=None, help="the stage to draw (default: first)")
     ds.add_argument("--out", type=Path, default=None,
                     help="the figure (default: DIR/decisions/KEY-stageK.png)")
+    dsum = dc_sub.add_parser("summary", help="how runs explored: decisions by source, the "
+                             "goal seen, steps before it was, explore stages turning back")
+    dsum.add_argument("dirs", type=Path, nargs="+", metavar="DIR",
+                      help="runs made with run.record_decisions=true")
 
     rp = sub.add_parser("replay", help="one recorded episode of a run again, as a video: what "
                         "the agent saw, its map, the stage's value map")
@@ -354,9 +359,12 @@ def _run(args: argparse.Namespace) -> int:
         _agent_process()
         return _tune(args)
     if args.command == "decisions":
-        from eval.run.decision_commands import show as show_decisions
+        from eval.run import decision_commands
 
-        show_decisions(args.dir, args.key, args.stage, args.out)
+        if args.action == "summary":
+            decision_commands.summary(args.dirs)
+        else:
+            decision_commands.show(args.dir, args.key, args.stage, args.out)
         return 0
     if args.command in ("eval", "ablate", "sweep") or (
             args.command == "bench" and args.target in ("eval", "chat", "ray", "tune")):

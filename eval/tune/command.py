@@ -11,8 +11,9 @@ decisions, then checked in closed loop on houses the tuning never saw.
    tuned before adds the states those parameters visit (a DAgger round).
 3. **Objective** (``eval.tune.decision_data``, ``mvpnav_jax.tuning_loss``): each decision's soft
    midterm goal and the cost of going there (``--objective``: one minus its progress rate to
-   the goal, or the detour), on the true navigable map (privileged information, used offline
-   only; the agent never reads it). ``--fixed`` parameters keep the config's values.
+   the goal or to where the goal is seen, or the detour), on the true navigable map
+   (privileged information, used offline only; the agent never reads it). ``--fixed``
+   parameters keep the config's values.
 4. **Optimisation** (``eval.tune.optimise``): Adam, full batch, ``--steps`` steps; the
    parameters of the step with the lowest validation loss are kept.
 5. **Outputs.** ``DIR/tuned.yaml`` (the given config with the tuned ``planner.*`` values:
@@ -101,7 +102,7 @@ def _records(folder: Path) -> list[dict]:
 
 
 def _rows(run_dirs: list[Path], catalog, houses: set, radius: float, objective: str,
-          log) -> tuple[list, Counter]:
+          sight_range: float, log) -> tuple[list, Counter]:
     """The tuning rows of every recorded decision of ``run_dirs`` in ``houses``."""
     found = []
     for run_dir in run_dirs:
@@ -120,7 +121,7 @@ def _rows(run_dirs: list[Path], catalog, houses: set, radius: float, objective: 
             scenes.clear()  # one house at a time
             scenes[name] = catalog.load(catalog.index(name))
         rows += prepare_episode(load_decisions(path), scenes[name], name, radius, skipped,
-                                objective=objective)
+                                objective=objective, sight_range=sight_range)
     return rows, skipped
 
 
@@ -196,7 +197,9 @@ def _tune(cfg: EvalConfig, out: Path, steps, from_runs, check_episodes, learning
         train, val = sorted(order[nval:]), sorted(order[:nval])
         held = sorted(set(names) - set(used))
     t = time.perf_counter()
-    every, skipped = _rows(decision_dirs, catalog, set(train + val), radius, objective, stream)
+    # the goal is seen from as far as the agent's map reaches (its detections go no farther)
+    every, skipped = _rows(decision_dirs, catalog, set(train + val), radius, objective,
+                           cfg.perception.map_range, stream)
     rows = {}
     for part, houses in (("train", train), ("validation", val)):
         rows[part] = [r for r in every if r.scene_id in set(houses)]
@@ -221,7 +224,7 @@ def _tune(cfg: EvalConfig, out: Path, steps, from_runs, check_episodes, learning
         f"{steps} steps (validation, {len(val)} houses)\n"
         + yaml.safe_dump(tree, sort_keys=False))
     summary = {
-        "objective": {"name": objective, "cost": OBJECTIVES[objective][0],
+        "objective": {"name": objective, "cost": OBJECTIVES[objective].formula,
                       "temperature": temperature,
                       "softmax": "(Phi - Phi_max) / (temperature * Phi_max) over live cells",
                       "note": PRIVILEGED_NOTE},

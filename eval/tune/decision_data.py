@@ -14,10 +14,12 @@ midterm goal there, or the detour through it::
 ``D`` geodesic metres on the house's true navigable map and ``goal`` the nearest view point of the
 episode's goal category; both are 0 on a shortest path. SPL is the distance gained over the path
 walked, so a stage's progress rate is its share of SPL whatever its length; the detour also
-weighs a cell by its distance, which favours short hops. This is privileged information, read
-here from the simulator's house for offline tuning only; the agent never sees it. A live cell
-the truth says is not navigable (a perception error) costs as much as the decision's worst
-reachable live cell.
+weighs a cell by its distance, which favours short hops. ``sight`` is the progress rate to the
+cells the goal can be seen from (``eval.world.episodes.sight_cells``) instead: an explore stage,
+nearly every decision the value map makes, is done once the goal is in view. This is
+privileged information, read here from the simulator's house for offline tuning only; the agent
+never sees it. A live cell the truth says is not navigable (a perception error) costs as much as
+the decision's worst reachable live cell.
 
 A row keeps its live cells only (nothing else enters the objective), as flat arrays; the rows are
 stacked into ``mvpnav_jax.DecisionCells`` by their number of live cells (a group per power of two,
@@ -30,7 +32,7 @@ import json
 import math
 from collections import Counter, defaultdict
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -38,10 +40,10 @@ import numpy as np
 
 from eval.agent.decision_records import Decisions, decisions_path
 from eval.run.scheduler import record_key
-from eval.world.episodes import geodesic_distance, goal_distance_field
+from eval.world.episodes import geodesic_distance, goal_distance_field, sight_cells
 from mvpnav_jax import DecisionCells, Entities, distance_transform, frontier_mask
 
-__all__ = ["OBJECTIVES", "TuneRow", "prepare_episode", "stack_rows", "stacked_order",
+__all__ = ["OBJECTIVES", "Objective", "TuneRow", "prepare_episode", "stack_rows", "stacked_order",
            "run_decisions"]
 
 _ENTITY = ("center", "extent", "score", "explored", "valid")
@@ -96,23 +98,39 @@ def _progress(from_agent, to_goal, d0):
     return np.where(reach, 1.0 - rate, np.inf)
 
 
-# name: (formula, cost f32[H, W] from the true geodesic metres agent -> cell, cell -> goal and
-# agent -> goal); module docstring
+class Objective(NamedTuple):
+    """A decision cell's cost: ``cost(from_agent, to_target, d0)`` f32[H, W] from the true
+    geodesic metres agent -> cell, cell -> target and agent -> target, the target being the
+    goal's view points (``"view points"``) or the cells it can be seen from (``"sight"``,
+    ``eval.world.episodes.sight_cells``)."""
+
+    formula: str
+    cost: Callable
+    target: str
+
+
 OBJECTIVES = {
-    "progress": ("1 - (D(agent, goal) - D(cell, goal)) / D(agent, cell), true geodesic metres",
-                 _progress),
-    "detour": ("(D(agent, cell) + D(cell, goal)) / D(agent, goal) - 1, true geodesic metres",
-               lambda from_agent, to_goal, d0: (from_agent + to_goal) / d0 - 1.0),
+    "progress": Objective(
+        "1 - (D(agent, goal) - D(cell, goal)) / D(agent, cell), true geodesic metres to the "
+        "goal's view points", _progress, "view points"),
+    "sight": Objective(
+        "1 - (D(agent, S) - D(cell, S)) / D(agent, cell), true geodesic metres to S, the cells "
+        "the goal can be seen from", _progress, "sight"),
+    "detour": Objective(
+        "(D(agent, cell) + D(cell, goal)) / D(agent, goal) - 1, true geodesic metres to the "
+        "goal's view points", lambda from_agent, to_goal, d0: (from_agent + to_goal) / d0 - 1.0,
+        "view points"),
 }
 
 
 def prepare_episode(dec: Decisions, scene, scene_id: str, view_point_radius: float,
                     skipped: Counter, stride: int = STRIDE,
-                    objective: str = "progress") -> list[TuneRow]:
+                    objective: str = "progress", sight_range: float = 5.0) -> list[TuneRow]:
     """The rows of one episode's decisions (``load_decisions``) in its house ``scene``; the
     decisions left out are counted in ``skipped`` by reason. A row's cells are its live cells on
     every ``stride``-th row and column, and the cell of the recorded g_mid; their costs are
-    ``OBJECTIVES[objective]``'s."""
+    ``OBJECTIVES[objective]``'s (``sight_range`` metres: how far the goal can be seen)."""
+    spec = OBJECTIVES[objective]
     a = dec.arrays
     if not np.allclose(dec.corner, scene.grid.origin, atol=1e-4) or \
             not math.isclose(dec.cell_size, scene.grid.cell_size):
@@ -124,7 +142,10 @@ def prepare_episode(dec: Decisions, scene, scene_id: str, view_point_radius: flo
     truth = np.zeros((H, W), bool)
     truth[:h, :w] = scene.navigable
     to_goal = np.full((H, W), np.inf, np.float32)
-    to_goal[:h, :w] = goal_distance_field(scene, dec.object_category, view_point_radius)
+    to_goal[:h, :w] = (goal_distance_field(scene, dec.object_category, view_point_radius)
+                       if spec.target == "view points" else
+                       geodesic_distance(scene.navigable, sight_cells(
+                           scene, dec.object_category, sight_range), c))
     xs, ys = (np.asarray(v) for v in dec.grid.cell_centers())
     lattice = np.zeros((H, W), bool)
     lattice[::stride, ::stride] = True
@@ -139,8 +160,11 @@ def prepare_episode(dec: Decisions, scene, scene_id: str, view_point_radius: flo
         pose = a["pose"][k].astype(np.float32)
         i, j = int(pose[1] / c), int(pose[0] / c)
         d0 = float(to_goal[i, j]) if 0 <= i < H and 0 <= j < W else math.inf
-        if not (math.isfinite(d0) and d0 > 0):
+        if not math.isfinite(d0):
             skipped["no true path from the agent to the goal"] += 1
+            continue
+        if d0 == 0:
+            skipped[f"the agent is on the objective's target ({spec.target}) already"] += 1
             continue
         # where the directional layer can be positive (directional_layer's rule), beyond
         # min_goal_distance (plan_stage's)
@@ -158,7 +182,7 @@ def prepare_episode(dec: Decisions, scene, scene_id: str, view_point_radius: flo
         start = np.zeros((H, W), bool)
         start[i, j] = True
         from_agent = geodesic_distance(truth, start, c)
-        cost = OBJECTIVES[objective][1](from_agent, to_goal, d0)
+        cost = spec.cost(from_agent, to_goal, d0)
         finite = live & np.isfinite(cost)
         if not finite.any():
             skipped["no live cell is truly reachable"] += 1

@@ -33,6 +33,7 @@ __all__ = [
     "EpisodeSamplingError",
     "goal_set",
     "view_points",
+    "sight_cells",
     "geodesic_distance",
     "goal_distance_field",
     "largest_component",
@@ -154,6 +155,56 @@ def goal_set(scene: Scene, category: str, radius: float = 1.0) -> GoalSet:
 def view_points(scene: Scene, category: str, radius: float = 1.0) -> np.ndarray:
     """f32[V, 2]: the (x, y) view points of ``category`` (see :func:`goal_set`)."""
     return goal_set(scene, category, radius).view_points
+
+
+def sight_cells(scene: Scene, category: str, sight_range: float) -> np.ndarray:
+    """bool[H, W]: the navigable cells from which an instance of ``category`` can be seen: within
+    ``sight_range`` metres of its 2-D box, the straight segment from the cell centre to the box's
+    nearest point crossing no opaque cell (a wall, or outside every floor and door). A plan-view
+    approximation of what a camera at any heading would see; all False when the category is
+    absent.
+
+    Raises:
+      KeyError: ``category`` is not in the vocabulary.
+    """
+    category_id(category)
+    grid = scene.grid
+    opaque = scene.wall | ~(scene.floor | scene.door)
+    xs, ys = (np.asarray(a, np.float64) for a in grid.cell_centers())
+    seen = np.zeros(grid.shape, bool)
+    for k in scene.instances_of(category):
+        obj = scene.objects[k - 1]
+        rows, cols = np.nonzero(scene.navigable & (_box_distance(obj, xs, ys) <= sight_range))
+        if not len(rows):
+            continue
+        px, py = xs[cols], ys[rows]
+        # the box's nearest point: the cell's offset in the box frame, clamped to the box
+        c, s = np.cos(obj.yaw), np.sin(obj.yaw)
+        dx, dy = px - obj.center[0], py - obj.center[1]
+        u = np.clip(c * dx + s * dy, -0.5 * obj.size[0], 0.5 * obj.size[0])
+        v = np.clip(-s * dx + c * dy, -0.5 * obj.size[1], 0.5 * obj.size[1])
+        qx, qy = obj.center[0] + c * u - s * v, obj.center[1] + s * u + c * v
+        for a in range(0, len(rows), _SIGHT_CHUNK):  # bounded memory: cells x samples
+            b = slice(a, a + _SIGHT_CHUNK)
+            clear = ~opaque[_segment_cells(grid, px[b], py[b], qx[b], qy[b],
+                                           sight_range)].any(axis=1)
+            seen[rows[b][clear], cols[b][clear]] = True
+    return seen
+
+
+_SIGHT_CHUNK = 4096
+
+
+def _segment_cells(grid, px, py, qx, qy, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) i64[P, S]: the cells of points every half cell along the segments p -> q f64[P]
+    (none longer than ``length`` metres), clamped to the grid."""
+    t = np.linspace(0.0, 1.0, int(np.ceil(2 * (length + 1e-6) / grid.cell_size)) + 1)
+    sx = px[:, None] + t[None, :] * (qx - px)[:, None]
+    sy = py[:, None] + t[None, :] * (qy - py)[:, None]
+    H, W = grid.shape
+    i = np.clip(np.floor((sy - grid.origin[1]) / grid.cell_size).astype(int), 0, H - 1)
+    j = np.clip(np.floor((sx - grid.origin[0]) / grid.cell_size).astype(int), 0, W - 1)
+    return i, j
 
 
 def _point_mask(grid, points: np.ndarray) -> np.ndarray:
