@@ -243,7 +243,13 @@ def test_mvpnav_tune_writes_a_loadable_config_and_checks_it_on_held_out_houses(d
     assert set(result["houses"]["train"] + result["houses"]["validation"]) == {
         "procedural_0", "procedural_1", "procedural_2"}
     assert "privileged" in result["objective"]["note"]
-    assert result["decisions"]["train"] + result["decisions"]["validation"] == 2 * len(rows[0])
+    # the default objective, sight, leaves out the decisions taken where the goal was in view
+    assert result["objective"]["name"] == "sight"
+    _, cfg, catalog, found = rows
+    sight = sum(len(prepare_episode(load_decisions(path), catalog.load(catalog.index(
+        record["scene_id"])), record["scene_id"], 1.0, Counter(), objective="sight",
+        sight_range=cfg.perception.map_range)) for record, path in found)
+    assert result["decisions"]["train"] + result["decisions"]["validation"] == 2 * sight
     assert result["optimiser"]["fixed"] == ["k_obstacle", "eta_explored"]
     assert result["params_after"]["eta_explored"] == pytest.approx(0.5, rel=1e-5)
     tuned = load_config(out / "tuned.yaml")

@@ -77,6 +77,8 @@ def _load_run_config(args: argparse.Namespace):
 
 
 def _parser() -> argparse.ArgumentParser:
+    from eval.tune import DEFAULT_FIXED, DEFAULT_OBJECTIVE
+
     parser = argparse.ArgumentParser(prog="mvpnav", description="MVP-Nav planning and evaluation")
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("bench", help="benchmarks")
@@ -216,13 +218,13 @@ def _parser() -> argparse.ArgumentParser:
     tn.add_argument("--temperature", type=float, default=0.05,
                     help="the soft goal's temperature, relative to each decision's best value "
                          "(default: %(default)s)")
-    tn.add_argument("--objective", default="progress",
+    tn.add_argument("--objective", default=DEFAULT_OBJECTIVE,
                     help="a cell's cost in hindsight: 1 - the progress rate of a midterm goal "
                          "there to the goal (progress) or to where the goal is seen (sight), or "
                          "the detour through it (detour) (default: %(default)s)")
-    tn.add_argument("--fixed", default="k_obstacle", metavar="NAMES",
+    tn.add_argument("--fixed", default=",".join(DEFAULT_FIXED), metavar="NAMES",
                     help="parameters kept at the config's values, comma-separated ('' for "
-                         "none; default: %(default)s, which also shapes the path)")
+                         "none; default: %(default)s)")
     tn.add_argument("--from-run", type=Path, action="append", default=[], metavar="DIR0",
                     help="learn from the decisions of this earlier run (mvpnav eval ... "
                          "run.record_decisions=true) instead of collecting them; repeat it to "

@@ -43,21 +43,18 @@ import yaml
 from eval.agent.decision_records import load_decisions
 from eval.run.config import EvalConfig, apply_overrides, config_to_dict, planner_params
 from eval.run.output_folder import hold
+from eval.tune import DEFAULT_FIXED, DEFAULT_OBJECTIVE
 from eval.tune.decision_data import OBJECTIVES, prepare_episode, run_decisions, stack_rows
 from eval.tune.optimise import check_fixed, fit
 from mvpnav_jax import TUNED, TUNING_BOUNDS
 
 __all__ = ["run_tune", "split_houses", "tuned_config", "PRIVILEGED_NOTE"]
 
-PRIVILEGED_NOTE = ("The tuning objective reads the houses' true navigable maps and goal view "
-                   "points (privileged information) offline, to score recorded decisions; the "
-                   "agent never reads them, in the collection runs or the check.")
+PRIVILEGED_NOTE = ("The tuning objective reads the houses' true navigable maps, goal view "
+                   "points and walls (privileged information) offline, to score recorded "
+                   "decisions; the agent never reads them, in the collection runs or the check.")
 DEFAULT_TEMPERATURE = 0.05
 DEFAULT_LEARNING_RATE = 0.05
-# k_obstacle also sets the front speed of the Eikonal solves the agent's path follows
-# (hazard_speed in mvpnav_jax/_lowlevel.py), which the objective does not see: lowered, it
-# scored well on goals and ran the agent into walls (docs/tuning.md)
-DEFAULT_FIXED = ("k_obstacle",)
 
 
 def split_houses(names: list[str], seed: int) -> tuple[list[str], list[str], list[str]]:
@@ -127,7 +124,7 @@ def _rows(run_dirs: list[Path], catalog, houses: set, radius: float, objective: 
 
 def run_tune(cfg: EvalConfig, *, out: Path, steps: int = 100, from_runs: Sequence[Path] = (),
              check_episodes: int | None = None, learning_rate: float = DEFAULT_LEARNING_RATE,
-             temperature: float = DEFAULT_TEMPERATURE, objective: str = "progress",
+             temperature: float = DEFAULT_TEMPERATURE, objective: str = DEFAULT_OBJECTIVE,
              fixed: Sequence[str] = DEFAULT_FIXED, check: bool = True, stream=None) -> dict:
     """Tune ``cfg``'s planner (module docstring); returns ``tune.json``'s content.
 
