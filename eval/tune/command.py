@@ -194,7 +194,8 @@ def _tune(cfg: EvalConfig, out: Path, steps, from_runs, check_episodes, learning
         train, val = sorted(order[nval:]), sorted(order[:nval])
         held = sorted(set(names) - set(used))
     t = time.perf_counter()
-    # the goal is seen from as far as the agent's map reaches (its detections go no farther)
+    # the goal counts as seen from as far as the agent's map reaches (detections reach farther,
+    # missed more often with distance)
     every, skipped = _rows(decision_dirs, catalog, set(train + val), radius, objective,
                            cfg.perception.map_range, stream)
     rows = {}
