@@ -290,8 +290,8 @@ def test_decisions_summary_counts_turn_backs_and_steps_before_the_goal_is_seen(m
     at step 40; another that never sees it."""
     import types
 
-    import eval.tune.decision_data as dd
-    from eval.run import cli, decision_commands
+    from eval.run import cli
+    from eval.tune import exploration
 
     def arrays(modes, steps, poses, goals, use_goal):
         return {"mode": np.array(modes), "step": np.array(steps),
@@ -307,10 +307,10 @@ def test_decisions_summary_counts_turn_backs_and_steps_before_the_goal_is_seen(m
                     [False, False]),
     }
     found = [({"success": 1.0, "spl": 0.5}, "a"), ({"success": 0.0, "spl": 0.0}, "b")]
-    monkeypatch.setattr(dd, "run_decisions", lambda run_dir: (found, []))
-    monkeypatch.setattr(decision_commands, "load_decisions",
+    monkeypatch.setattr(exploration, "run_decisions", lambda run_dir: (found, []))
+    monkeypatch.setattr(exploration, "load_decisions",
                         lambda key: types.SimpleNamespace(arrays=episodes[key]))
-    s = decision_commands.exploration_stats("run")
+    s = exploration.exploration_stats("run")
     assert s["decisions"] == {"argmax": 5, "given": 1} and s["modes"] == {"explore": 5, "find": 1}
     assert s["seen"] == 1 and s["steps_before_seen"] == {"mean": 40.0, "median": 40.0}
     # a's stages 1 (ahead) and 2 (behind) count; b moved 0.1 m only

@@ -361,12 +361,14 @@ def _run(args: argparse.Namespace) -> int:
         _agent_process()
         return _tune(args)
     if args.command == "decisions":
-        from eval.run import decision_commands
-
         if args.action == "summary":
-            decision_commands.summary(args.dirs)
+            from eval.tune.exploration import summary
+
+            summary(args.dirs)
         else:
-            decision_commands.show(args.dir, args.key, args.stage, args.out)
+            from eval.run.decision_commands import show
+
+            show(args.dir, args.key, args.stage, args.out)
         return 0
     if args.command in ("eval", "ablate", "sweep") or (
             args.command == "bench" and args.target in ("eval", "chat", "ray", "tune")):
