@@ -43,7 +43,8 @@ from mvpnav_jax import Entities, GridSpec, PlannerParams
 
 from .recorded_stage import RecordedStage
 
-__all__ = ["DecisionLog", "Decisions", "load_decisions", "save_decisions", "decisions_path"]
+__all__ = ["DecisionLog", "Decisions", "load_decisions", "save_decisions", "decisions_path",
+           "goal_sources"]
 
 _ENTITY = ("center", "extent", "score", "explored", "valid")
 _PARAMS = tuple(f.name for f in dataclasses.fields(PlannerParams))
@@ -106,6 +107,14 @@ def save_decisions(folder: str | Path, arrays: dict) -> Path | None:
     np.savez_compressed(tmp, **arrays)
     tmp.replace(path)  # a kill mid-write leaves no torn file under the episode's name
     return path
+
+
+def goal_sources(arrays: dict) -> list[str]:
+    """Where each decision's g_mid came from, str[S] of a file's ``arrays``: ``"given"`` (an
+    approach point or a kept goal, ``use_goal``), ``"argmax"`` (the value map's) or ``"none"``
+    (the value map had no goal)."""
+    return ["given" if given else ("argmax" if has else "none")
+            for given, has in zip(arrays["use_goal"], arrays["has_goal"])]
 
 
 class Decisions(NamedTuple):

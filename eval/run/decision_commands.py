@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.agent.decision_records import decisions_path, load_decisions
+from eval.agent.decision_records import decisions_path, goal_sources, load_decisions
 
 __all__ = ["show"]
 
@@ -38,8 +38,7 @@ def show(run_dir: Path, key: str, stage: int | None = None, out: Path | None = N
           f"{dec.obstacle.shape[1]}x{dec.obstacle.shape[2]} cells of {dec.cell_size} m",
           file=stream)
     print("stage  step  mode     entities  g_mid (map frame)  from", file=stream)
-    for k in range(len(dec)):
-        source = "given" if a["use_goal"][k] else ("argmax" if a["has_goal"][k] else "none")
+    for k, source in enumerate(goal_sources(a)):
         print(f"{a['stage'][k]:5d} {a['step'][k]:5d}  {a['mode'][k]:<8} "
               f"{int(a['entity_valid'][k].sum()):8d}  ({a['g_mid'][k][0]:6.2f}, "
               f"{a['g_mid'][k][1]:6.2f})   {source}", file=stream)

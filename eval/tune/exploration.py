@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.agent.decision_records import load_decisions
+from eval.agent.decision_records import goal_sources, load_decisions
 from eval.tune.decision_data import run_decisions
 
 __all__ = ["exploration_stats", "summary"]
@@ -41,8 +41,7 @@ def exploration_stats(run_dir: Path) -> dict:
     for record, path in found:
         a = load_decisions(path).arrays
         modes.update(str(m) for m in a["mode"])
-        sources.update("given" if g else ("argmax" if h else "none")
-                       for g, h in zip(a["use_goal"], a["has_goal"]))
+        sources.update(goal_sources(a))
         finds = np.flatnonzero(a["mode"] == "find")
         if len(finds):
             before.append(int(a["step"][finds[0]]))

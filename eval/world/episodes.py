@@ -201,20 +201,22 @@ def _segment_cells(grid, px, py, qx, qy, length: float) -> tuple[np.ndarray, np.
     t = np.linspace(0.0, 1.0, int(np.ceil(2 * (length + 1e-6) / grid.cell_size)) + 1)
     sx = px[:, None] + t[None, :] * (qx - px)[:, None]
     sy = py[:, None] + t[None, :] * (qy - py)[:, None]
-    H, W = grid.shape
-    i = np.clip(np.floor((sy - grid.origin[1]) / grid.cell_size).astype(int), 0, H - 1)
-    j = np.clip(np.floor((sx - grid.origin[0]) / grid.cell_size).astype(int), 0, W - 1)
-    return i, j
+    i, j = _world_to_cell(grid, sx, sy)
+    return np.clip(i, 0, grid.shape[0] - 1), np.clip(j, 0, grid.shape[1] - 1)
+
+
+def _world_to_cell(grid, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) int arrays of the cells containing world points ``x``, ``y``: GridSpec's
+    world_to_cell rule in numpy (JAX would compile for every number of points)."""
+    return (np.floor((y - grid.origin[1]) / grid.cell_size).astype(int),
+            np.floor((x - grid.origin[0]) / grid.cell_size).astype(int))
 
 
 def _point_mask(grid, points: np.ndarray) -> np.ndarray:
     """bool[H, W]: the cells containing ``points`` f32[V, 2] (all inside the grid)."""
     mask = np.zeros(grid.shape, bool)
     points = np.asarray(points, np.float64).reshape(-1, 2)
-    # GridSpec.world_to_cell's rule, in numpy (JAX would compile for every number of points)
-    i = np.floor((points[:, 1] - grid.origin[1]) / grid.cell_size).astype(int)
-    j = np.floor((points[:, 0] - grid.origin[0]) / grid.cell_size).astype(int)
-    mask[i, j] = True
+    mask[_world_to_cell(grid, points[:, 0], points[:, 1])] = True
     return mask
 
 
